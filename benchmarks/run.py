@@ -1,0 +1,149 @@
+"""``make bench``: the emulator's speed figures. Prints a table and writes bench/results.json.
+
+- free-running real-time factor (drive s per wall s, one core, no CAN) on the default plant with all four
+  filter slots active and PRBS excitation on; the median of several runs, and the ratio to a bare loop;
+- real-time pacing held for a while (default 60 s): tick-chunk overruns and start-lateness percentiles.
+"""
+
+from __future__ import annotations
+
+import argparse
+import json
+import platform
+import statistics
+import time
+from pathlib import Path
+
+import numpy as np
+
+from drive_emulator.filters import FilterSpec
+from drive_emulator.firmware import Firmware
+from drive_emulator.pacing import Pacer
+from drive_emulator.plant import load_plant
+from drive_emulator.timing import TS_V
+
+ROOT = Path(__file__).resolve().parent.parent
+FILTERS = (
+    FilterSpec(type="lag2", fZ=146.0, fP=74.0, DZ=0.5, DP=0.5),
+    FilterSpec(type="notch", fN=600.0, Dz=0.1, Dp=0.5),
+    FilterSpec(type="lowpass2", fP=900.0, DP=0.7),
+    FilterSpec(type="lag1", fZ=300.0, fP=200.0),
+)
+
+
+def _firmware(loaded: bool) -> Firmware:
+    firmware = Firmware(load_plant(ROOT / "plants" / "montech-belt.toml"), recorder_capacity=1 << 16)
+    if loaded:
+        for slot, spec in enumerate(FILTERS, start=1):
+            firmware.set_filter(slot, spec)
+        firmware.set_parameters(
+            {
+                "excitation.kind": "prbs",
+                "excitation.prbs_bits": 12,
+                "excitation.amplitude": 5.0,
+                "excitation.max_duration_s": 3600.0,
+            }
+        )
+    firmware.enable()
+    if loaded:
+        firmware.start_excitation()
+    firmware.run(400)  # compile / warm up
+    return firmware
+
+
+def real_time_factor(loaded: bool, drive_s: float, runs: int) -> list[float]:
+    """Drive seconds per wall second of `runs` free-running runs of `drive_s` each."""
+    factors = []
+    for _ in range(runs):
+        firmware = _firmware(loaded)
+        ticks = round(drive_s / TS_V)
+        start = time.perf_counter()
+        for _ in range(ticks // 400):  # the chunk size the offline simulation uses
+            firmware.run(400)
+        factors.append(drive_s / (time.perf_counter() - start))
+        assert firmware.status().state == "enabled" and firmware.exciting == loaded
+    return factors
+
+
+def realtime_pacing(duration_s: float) -> dict:
+    firmware = _firmware(loaded=True)
+    pacer = Pacer(1.0, chunk_ticks=4)
+    stats = pacer.run(firmware.run, round(duration_s / TS_V))
+    return {
+        "drive_s": stats.drive_s,
+        "wall_s": stats.wall_s,
+        "chunks": stats.chunks,
+        "chunk_ms": 4 * TS_V * 1e3,
+        "overruns": stats.overruns,
+        "lateness_p50_ms": stats.lateness_p50_s * 1e3,
+        "lateness_p99_ms": stats.lateness_p99_s * 1e3,
+        "lateness_max_ms": stats.lateness_max_s * 1e3,
+    }
+
+
+def main() -> int:
+    parser = argparse.ArgumentParser(description=__doc__.splitlines()[0])
+    parser.add_argument("--runs", type=int, default=5, help="free-running runs per case")
+    parser.add_argument("--drive-s", type=float, default=10.0, help="drive time per free-running run, s")
+    parser.add_argument("--realtime-s", type=float, default=60.0, help="real-time pacing duration, s")
+    parser.add_argument("--out", default=str(ROOT / "bench" / "results.json"))
+    args = parser.parse_args()
+
+    loaded, bare = [], []
+    for _ in range(args.runs):  # interleaved, so that clock changes of the machine hit both alike
+        loaded += real_time_factor(True, args.drive_s, 1)
+        bare += real_time_factor(False, args.drive_s, 1)
+    print(f"real-time pacing for {args.realtime_s:g} s ...", flush=True)
+    paced = realtime_pacing(args.realtime_s)
+    results = {
+        "machine": {
+            "python": platform.python_version(),
+            "processor": platform.processor() or platform.machine(),
+        },
+        "free_running": {
+            "plant": "montech-belt",
+            "drive_s_per_run": args.drive_s,
+            "runs": args.runs,
+            "rtf_4_filters_prbs_median": statistics.median(loaded),
+            "rtf_4_filters_prbs_all": loaded,
+            "rtf_bare_median": statistics.median(bare),
+            "ratio_loaded_to_bare": statistics.median(loaded) / statistics.median(bare),
+        },
+        "realtime": paced,
+    }
+    fr = results["free_running"]
+    rows = [
+        (
+            "free-running RTF, 4 filters + PRBS (median)",
+            f"{fr['rtf_4_filters_prbs_median']:.0f}x",
+            f"min {min(loaded):.0f}x, max {max(loaded):.0f}x over {args.runs} runs of {args.drive_s:g} s",
+        ),
+        (
+            "free-running RTF, bare loop (median)",
+            f"{fr['rtf_bare_median']:.0f}x",
+            f"loaded/bare = {fr['ratio_loaded_to_bare']:.2f}",
+        ),
+        (
+            "real-time: chunk overruns",
+            f"{paced['overruns']}",
+            f"of {paced['chunks']} chunks of {paced['chunk_ms']:g} ms",
+        ),
+        (
+            "real-time: start lateness p50 / p99",
+            f"{paced['lateness_p50_ms']:.3f} / {paced['lateness_p99_ms']:.3f} ms",
+            f"max {paced['lateness_max_ms']:.2f} ms over {paced['drive_s']:g} s",
+        ),
+    ]
+    width = max(len(r[0]) for r in rows)
+    print(f"\n{'figure':<{width}}  {'value':>16}  note")
+    for name, value, note in rows:
+        print(f"{name:<{width}}  {value:>16}  {note}")
+    out = Path(args.out)
+    out.parent.mkdir(parents=True, exist_ok=True)
+    out.write_text(json.dumps(results, indent=2, default=float) + "\n")
+    print(f"\nwrote {out}")
+    return 0 if np.isfinite(fr["rtf_4_filters_prbs_median"]) else 1
+
+
+if __name__ == "__main__":
+    raise SystemExit(main())

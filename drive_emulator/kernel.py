@@ -1,0 +1,337 @@
+"""The compiled fixed-step loop: velocity ticks at 4 kHz, each running four 16 kHz current-loop steps.
+
+One function, ``run_ticks``, does the whole signal path of drive-model.md for a number of velocity ticks:
+encoder -> velocity estimate -> PI -> filter chain -> clamp -> current PI -> voltage delay -> plant.
+It is compiled by numba (plain Python reaches about 1x real time, the benchmark asks for 50x). All state
+lives in arrays owned by ``firmware.Firmware``; the slots of the small state and configuration vectors
+are named by the constants below. The function returns early after a tick in which an event happened
+(fault, end of excitation) so that the caller can react between ticks.
+"""
+
+from __future__ import annotations
+
+import math
+
+import numba
+import numpy as np
+
+from .timing import STEPS_PER_TICK, TS_V
+
+# drive states
+STATE_DISABLED = 0
+STATE_ENABLED = 1
+STATE_FAULT = 2
+
+# fault bits (latched in SI_FAULTS)
+FAULT_OVERSPEED = 1
+FAULT_CURRENT_CLAMP = 2
+FAULT_BAD_STATE = 4
+FAULT_HOST_HEARTBEAT = 8
+
+# why the excitation ended (SI_EXC_END)
+EXC_END_NONE = 0
+EXC_END_COMPLETE = 1  # a chirp reached its end
+EXC_END_DURATION = 2  # excitation.max_duration_s
+EXC_END_LIMIT = 3  # velocity limit exceeded or current command clamped
+EXC_END_STOPPED = 4  # stopped by command, disable or fault
+
+# excitation playback (CFG_EXC_END)
+EXC_REPEAT = 0
+EXC_STOP = 1
+EXC_HOLD = 2
+
+# configuration vector (float64), written by the firmware between calls
+CFG_KP = 0  # velocity PI gain, A/(rad/s)
+CFG_KI = 1  # Ts_v / Tn (0: integral off)
+CFG_KP_I = 2  # current PI gain, V/A
+CFG_KI_I = 3  # Ts_i / Ti_i
+CFG_U_MAX = 4  # voltage clamp, V
+CFG_I_MAX = 5  # current command clamp, A
+CFG_COUNTS_PER_RAD = 6
+CFG_V_CMD = 7  # velocity command (limited), rad/s
+CFG_V_OFFSET = 8  # velocity offset while exciting, rad/s
+CFG_V_LIMIT = 9  # rad/s
+CFG_OVERSPEED = 10  # rad/s
+CFG_CLAMP_TICKS = 11  # clamp ticks before the fault
+CFG_NOISE = 12  # velocity noise, rad/s rms
+CFG_EXC_AT_CURRENT = 13  # 0: at the velocity command, 1: at the current command
+CFG_EXC_END = 14
+CFG_EXC_MAX_TICKS = 15
+CFG_FRICTION_ITERATIONS = 16
+N_CFG = 17
+
+# float state vector
+S_COUNTS_PREV = 0  # previous quantised motor position, counts
+S_V_SUM = 1  # velocity PI error sum, rad/s
+S_I_SUM = 2  # current PI error sum, A
+S_U_PREV = 3  # voltage computed at the previous current step, applied now, V
+S_I_REF = 4  # current reference in force (computed one tick earlier), A
+N_S = 5
+
+# integer state vector
+SI_TICK = 0  # velocity ticks since start
+SI_STATE = 1
+SI_FAULTS = 2
+SI_EXC_ON = 3
+SI_EXC_K = 4  # excitation sample index
+SI_EXC_END = 5
+SI_CLAMP_RUN = 6  # consecutive clamped ticks
+SI_EVENTS = 7  # set when the call returned because of an event
+SI_REC_POS = 8  # recorder write position (total samples written)
+N_SI = 9
+
+# recorder channels
+REC_R = 0  # velocity command incl. excitation and offset, rad/s
+REC_E = 1  # velocity error, rad/s
+REC_V = 2  # velocity estimate, rad/s
+REC_I_CMD = 3  # current command after filters and clamp, A
+REC_I = 4  # actual current, A
+REC_THETA = 5  # motor position as the encoder reads it, rad
+REC_EXC = 6  # excitation value, rad/s or A
+N_REC = 7
+RECORDER_CHANNELS = ("r", "e", "v", "i_cmd", "i", "theta", "excitation")
+
+
+@numba.njit(cache=True)
+def _gaussian(rng: np.ndarray) -> float:
+    """Standard normal sample from a xorshift64* generator whose state is rng[0] (Box-Muller)."""
+    u = np.empty(2)
+    for j in range(2):
+        s = rng[0]
+        s ^= s >> np.uint64(12)
+        s ^= s << np.uint64(25)
+        s ^= s >> np.uint64(27)
+        rng[0] = s
+        u[j] = ((s * np.uint64(2685821657736338717)) >> np.uint64(11)) * (1.0 / 9007199254740992.0)
+    return math.sqrt(-2.0 * math.log(1.0 - u[0])) * math.cos(2.0 * math.pi * u[1])
+
+
+@numba.njit(cache=True)
+def _chain_output(x: float, coef: np.ndarray, fstate: np.ndarray) -> float:
+    """Output of the filter chain for input x without advancing its state (transposed direct form II)."""
+    y = x
+    for j in range(coef.shape[0]):
+        y = coef[j, 0] * y + fstate[j, 0]
+    return y
+
+
+@numba.njit(cache=True)
+def _chain_advance(x: float, coef: np.ndarray, fstate: np.ndarray) -> float:
+    y = x
+    for j in range(coef.shape[0]):
+        xin = y
+        y = coef[j, 0] * xin + fstate[j, 0]
+        fstate[j, 0] = coef[j, 1] * xin - coef[j, 3] * y + fstate[j, 1]
+        fstate[j, 1] = coef[j, 2] * xin - coef[j, 4] * y
+    return y
+
+
+@numba.njit(cache=True)
+def _fault(code: int, si: np.ndarray, s: np.ndarray, x: np.ndarray, fstate: np.ndarray) -> None:
+    """Latch a fault: the power stage turns off at once and the excitation stops."""
+    si[SI_STATE] = STATE_FAULT
+    si[SI_FAULTS] |= code
+    if si[SI_EXC_ON] != 0:
+        si[SI_EXC_ON] = 0
+        si[SI_EXC_END] = EXC_END_STOPPED
+    si[SI_EVENTS] = 1
+    s[S_V_SUM] = 0.0
+    s[S_I_SUM] = 0.0
+    s[S_U_PREV] = 0.0
+    s[S_I_REF] = 0.0
+    fstate[:, :] = 0.0
+    x[0] = 0.0
+
+
+@numba.njit(cache=True)
+def run_ticks(
+    n_ticks: int,
+    x: np.ndarray,
+    ad: np.ndarray,
+    bu: np.ndarray,
+    bt: np.ndarray,
+    gap_coupling: np.ndarray,
+    gap_half: np.ndarray,
+    gap_stiffness: np.ndarray,
+    friction_mass: np.ndarray,
+    friction_torque: np.ndarray,
+    coef: np.ndarray,
+    fstate: np.ndarray,
+    excitation: np.ndarray,
+    cfg: np.ndarray,
+    s: np.ndarray,
+    si: np.ndarray,
+    rng: np.ndarray,
+    rec: np.ndarray,
+    rec_tick: np.ndarray,
+) -> int:
+    """Run up to `n_ticks` velocity ticks; return how many ran (fewer when an event ended the call).
+
+    Parameters
+    ----------
+    x : plant state [i, theta_0.., omega_0..] (A, rad, rad/s), advanced in place
+    ad, bu, bt : per-mode discrete plant matrices at Ts_i (``dynamics.DiscreteModes``)
+    gap_coupling, gap_half, gap_stiffness : couplings with backlash, half their gap (rad), stiffness (Nm/rad)
+    friction_mass, friction_torque : masses with Coulomb friction and its level (Nm)
+    coef, fstate : filter chain, (slots, 5) coefficients [b0 b1 b2 a1 a2] and (slots, 2) states
+    excitation : the excitation sequence (``excitation.ExcitationSequence.samples``)
+    cfg, s, si, rng : configuration, float state, integer state, noise generator state
+    rec, rec_tick : recorder ring (N_REC, capacity) and the tick of each sample
+    """
+    n_mass = (x.shape[0] - 1) // 2
+    w0 = 1 + n_mass  # index of omega_0
+    capacity = rec.shape[1]
+    n_gap = gap_coupling.shape[0]
+    n_fric = friction_mass.shape[0]
+    tau = np.zeros(n_mass)
+    tau_f = np.zeros(n_fric)
+    x_next = np.empty_like(x)
+    rad_per_count = 1.0 / cfg[CFG_COUNTS_PER_RAD]
+    i_max = cfg[CFG_I_MAX]
+    n_exc = excitation.shape[0]
+    si[SI_EVENTS] = 0
+    done = 0
+    while done < n_ticks:
+        enabled = si[SI_STATE] == STATE_ENABLED
+        # --- velocity tick: encoder, backward difference, error
+        counts = np.floor(x[1] * cfg[CFG_COUNTS_PER_RAD])
+        v = (counts - s[S_COUNTS_PREV]) * rad_per_count / TS_V
+        s[S_COUNTS_PREV] = counts
+        if cfg[CFG_NOISE] > 0.0:
+            v += cfg[CFG_NOISE] * _gaussian(rng)
+        exc = 0.0
+        offset = 0.0
+        if si[SI_EXC_ON] != 0:
+            k = si[SI_EXC_K]
+            end = cfg[CFG_EXC_END]
+            if k >= cfg[CFG_EXC_MAX_TICKS]:
+                si[SI_EXC_ON] = 0
+                si[SI_EXC_END] = EXC_END_DURATION
+                si[SI_EVENTS] = 1
+            elif end == EXC_REPEAT:
+                exc = excitation[k % n_exc]
+            elif k < n_exc:
+                exc = excitation[k]
+            elif end == EXC_HOLD:
+                exc = excitation[n_exc - 1]
+            else:
+                si[SI_EXC_ON] = 0
+                si[SI_EXC_END] = EXC_END_COMPLETE
+                si[SI_EVENTS] = 1
+            if si[SI_EXC_ON] != 0:
+                si[SI_EXC_K] = k + 1
+                offset = cfg[CFG_V_OFFSET]
+            else:
+                exc = 0.0
+        at_current = cfg[CFG_EXC_AT_CURRENT] != 0.0
+        r = cfg[CFG_V_CMD] + offset + (0.0 if at_current else exc)
+        e = r - v
+        i_cmd = 0.0
+        clamped = False
+        if enabled:
+            # --- PI with anti-windup: the error is not summed while it drives the output into the clamp
+            v_sum = s[S_V_SUM] + e if cfg[CFG_KI] > 0.0 else 0.0
+            y = _chain_output(cfg[CFG_KP] * (e + cfg[CFG_KI] * v_sum), coef, fstate)
+            if cfg[CFG_KI] > 0.0 and abs(y) > i_max and (y > 0.0) == (e > 0.0):
+                v_sum = s[S_V_SUM]
+            s[S_V_SUM] = v_sum
+            y = _chain_advance(cfg[CFG_KP] * (e + cfg[CFG_KI] * v_sum), coef, fstate)
+            clamped = abs(y) > i_max
+            i_cmd = min(max(y, -i_max), i_max)
+            if at_current:
+                total = i_cmd + exc
+                clamped = clamped or abs(total) > i_max
+                i_cmd = min(max(total, -i_max), i_max)
+            si[SI_CLAMP_RUN] = si[SI_CLAMP_RUN] + 1 if clamped else 0
+        # --- recorder
+        pos = si[SI_REC_POS] % capacity
+        rec[REC_R, pos] = r
+        rec[REC_E, pos] = e
+        rec[REC_V, pos] = v
+        rec[REC_I_CMD, pos] = i_cmd
+        rec[REC_I, pos] = x[0]
+        rec[REC_THETA, pos] = counts * rad_per_count
+        rec[REC_EXC, pos] = exc
+        rec_tick[pos] = si[SI_TICK]
+        si[SI_REC_POS] += 1
+        # --- protection
+        if si[SI_STATE] != STATE_FAULT and abs(v) > cfg[CFG_OVERSPEED]:
+            _fault(FAULT_OVERSPEED, si, s, x, fstate)
+        elif enabled:
+            if si[SI_CLAMP_RUN] > cfg[CFG_CLAMP_TICKS]:
+                _fault(FAULT_CURRENT_CLAMP, si, s, x, fstate)
+            elif si[SI_EXC_ON] != 0 and (abs(v) > cfg[CFG_V_LIMIT] or clamped):
+                si[SI_EXC_ON] = 0
+                si[SI_EXC_END] = EXC_END_LIMIT
+                si[SI_EVENTS] = 1
+        powered = si[SI_STATE] == STATE_ENABLED
+        if not powered:
+            i_cmd = 0.0
+        # --- four current-loop steps with the reference computed one tick earlier
+        for _ in range(STEPS_PER_TICK):
+            u = 0.0
+            if powered:
+                e_i = s[S_I_REF] - x[0]
+                i_sum = s[S_I_SUM] + e_i
+                u = cfg[CFG_KP_I] * (e_i + cfg[CFG_KI_I] * i_sum)
+                u_max = cfg[CFG_U_MAX]
+                if abs(u) > u_max:
+                    u = u_max if u > 0.0 else -u_max
+                    if (e_i > 0.0) == (u > 0.0):
+                        i_sum = s[S_I_SUM]  # anti-windup at the voltage clamp
+                s[S_I_SUM] = i_sum
+            # plant mode: power stage, and which backlash couplings are in contact
+            mode = 1 if powered else 0
+            tau[:] = 0.0
+            for j in range(n_gap):
+                c = gap_coupling[j]
+                twist = x[1 + c] - x[2 + c]
+                if abs(twist) > gap_half[j]:
+                    mode += 2 << j
+                    offset_torque = gap_stiffness[j] * gap_half[j] * (1.0 if twist > 0.0 else -1.0)
+                    tau[c] += offset_torque
+                    tau[c + 1] -= offset_torque
+            a_m = ad[mode]
+            bu_m = bu[mode]
+            bt_m = bt[mode]
+            for row in range(x.shape[0]):
+                acc = bu_m[row] * s[S_U_PREV]
+                for col in range(x.shape[0]):
+                    acc += a_m[row, col] * x[col]
+                for m in range(n_mass):
+                    acc += bt_m[row, m] * tau[m]
+                x_next[row] = acc
+            if n_fric > 0:
+                # Coulomb friction, implicit: the torque in [-F, F] that brings the end-of-step velocity
+                # to zero if it can (sticking), else -F sign(velocity) (sliding). Projected Gauss-Seidel
+                # over the friction masses (exact in one pass for a single one).
+                tau_f[:] = 0.0
+                for _it in range(int(cfg[CFG_FRICTION_ITERATIONS])):
+                    for j in range(n_fric):
+                        mj = friction_mass[j]
+                        w = x_next[w0 + mj]
+                        for k in range(n_fric):
+                            w += bt_m[w0 + mj, friction_mass[k]] * tau_f[k]
+                        new = tau_f[j] - w / bt_m[w0 + mj, mj]
+                        limit = friction_torque[j]
+                        tau_f[j] = min(max(new, -limit), limit)
+                for row in range(x.shape[0]):
+                    for k in range(n_fric):
+                        x_next[row] += bt_m[row, friction_mass[k]] * tau_f[k]
+            x[:] = x_next
+            s[S_U_PREV] = u
+        s[S_I_REF] = i_cmd
+        finite = True
+        for row in range(x.shape[0]):
+            finite = finite and math.isfinite(x[row])
+        if not finite:
+            # the state cannot be continued: latch the fault and restart the plant at rest
+            if si[SI_STATE] != STATE_FAULT:
+                _fault(FAULT_BAD_STATE, si, s, x, fstate)
+            x[:] = 0.0
+            s[S_COUNTS_PREV] = 0.0
+        si[SI_TICK] += 1
+        done += 1
+        if si[SI_EVENTS] != 0:
+            break
+    return done

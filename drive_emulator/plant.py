@@ -1,0 +1,540 @@
+"""Mechanical plant description: loading and validating plant files, linear models, eqs. 1-9.
+
+A plant is a chain of up to 8 rigid masses: the motor rotor (mass 0) followed by zero or more
+loads, each joined to the previous mass by a spring ``c`` and a damper ``d`` (optionally with a
+backlash gap) and each with viscous and Coulomb friction to ground.  The file format is the TOML
+schema of ``shared/reference/drive-model.md``.  All quantities are SI (rad, rad/s, A, V, Nm,
+kg m^2, s); frequencies in Hz.
+"""
+
+from __future__ import annotations
+
+import math
+import os
+import tomllib
+from collections.abc import Mapping
+from dataclasses import dataclass
+from typing import Any
+
+import numpy as np
+
+__all__ = [
+    "DriveHardware",
+    "Load",
+    "MAX_BACKLASH_COUPLINGS",
+    "MAX_LOADS",
+    "MAX_MASSES",
+    "Motor",
+    "Plant",
+    "PlantFileError",
+    "TwoMassParameters",
+    "load_plant",
+    "mechanical_state_space",
+    "plant_from_dict",
+    "two_mass_parameters",
+]
+
+MAX_MASSES = 8
+MAX_LOADS = MAX_MASSES - 1
+# Each backlash gap needs its own contact-state bookkeeping in the integrator; three is the budget.
+MAX_BACKLASH_COUPLINGS = 3
+# The current loop samples at 16 kHz; its bandwidth must stay well below that for the PI design
+# Kp_i = 2 pi f L to be stable with the one-sample transport delay.
+MAX_CURRENT_LOOP_HZ = 4000.0
+
+
+class PlantFileError(ValueError):
+    """A plant file or plant mapping is malformed.
+
+    The message always names the source (file path or ``"<dict>"``) and, where there is one, the
+    dotted key at fault, e.g. ``"plants/x.toml: key 'load[0].c': must be > 0 (got -3.0)"``.
+    """
+
+
+@dataclass(frozen=True)
+class Motor:
+    """Motor rotor and winding.
+
+    Attributes
+    ----------
+    J : float
+        Rotor inertia, kg m^2.
+    kt : float
+        Torque constant, Nm/A (the back-EMF constant ke equals kt in SI units), V s/rad.
+    R : float
+        Winding resistance, ohm.
+    L : float
+        Winding inductance, H.
+    i_max : float
+        Peak current limit, A.
+    b : float
+        Viscous friction to ground, Nm s/rad.
+    coulomb : float
+        Coulomb friction torque, Nm.
+    """
+
+    J: float
+    kt: float
+    R: float
+    L: float
+    i_max: float
+    b: float = 0.0
+    coulomb: float = 0.0
+
+
+@dataclass(frozen=True)
+class DriveHardware:
+    """Drive electronics that shape the measured response.
+
+    Attributes
+    ----------
+    current_loop_hz : float
+        Design bandwidth of the current PI, Hz (Kp_i = 2 pi f L, Ti_i = L/R).
+    encoder_counts : int
+        Position resolution, counts per revolution.
+    dc_bus_v : float
+        DC bus voltage, V; the current controller's output is clamped to +-dc_bus_v/sqrt(3).
+    velocity_noise : float
+        White noise added to the velocity estimate, rad/s rms.
+    """
+
+    current_loop_hz: float
+    encoder_counts: int
+    dc_bus_v: float
+    velocity_noise: float = 0.0
+
+
+@dataclass(frozen=True)
+class Load:
+    """One further mass in the chain and its coupling to the previous mass.
+
+    Attributes
+    ----------
+    J : float
+        Inertia of this mass, kg m^2.
+    c : float
+        Stiffness of the coupling to the previous mass, Nm/rad.
+    d : float
+        Damping of that coupling, Nm s/rad.
+    b : float
+        Viscous friction of this mass to ground, Nm s/rad.
+    coulomb : float
+        Coulomb friction torque of this mass, Nm.
+    backlash : float
+        Total gap of the coupling to the previous mass, rad (0 = no backlash).
+    """
+
+    J: float
+    c: float
+    d: float
+    b: float = 0.0
+    coulomb: float = 0.0
+    backlash: float = 0.0
+
+
+@dataclass(frozen=True)
+class Plant:
+    """A validated plant: motor, drive hardware and a chain of loads.
+
+    Attributes
+    ----------
+    name : str
+        Plant name (by convention the plant file's stem).
+    motor : Motor
+        Motor rotor (mass 0) and winding.
+    drive : DriveHardware
+        Drive electronics.
+    loads : tuple of Load
+        Further masses in chain order; coupling ``k`` joins mass ``k`` and mass ``k + 1``.
+    source : str
+        File path the plant was loaded from, or ``"<dict>"``.
+    """
+
+    name: str
+    motor: Motor
+    drive: DriveHardware
+    loads: tuple[Load, ...]
+    source: str = "<dict>"
+
+    def __post_init__(self) -> None:
+        # Accept a list for convenience but store a tuple so the plant stays hashable and immutable.
+        if not isinstance(self.loads, tuple):
+            object.__setattr__(self, "loads", tuple(self.loads))
+
+    @property
+    def n_masses(self) -> int:
+        """Number of masses, motor included."""
+        return 1 + len(self.loads)
+
+    def inertias(self) -> np.ndarray:
+        """Inertias ``[motor.J, *load.J]``, kg m^2, shape (n,)."""
+        return np.array([self.motor.J, *(ld.J for ld in self.loads)], dtype=float)
+
+    def viscous(self) -> np.ndarray:
+        """Viscous friction to ground of each mass, Nm s/rad, shape (n,)."""
+        return np.array([self.motor.b, *(ld.b for ld in self.loads)], dtype=float)
+
+    def coulomb(self) -> np.ndarray:
+        """Coulomb friction torque of each mass, Nm, shape (n,)."""
+        return np.array([self.motor.coulomb, *(ld.coulomb for ld in self.loads)], dtype=float)
+
+    def stiffness(self) -> np.ndarray:
+        """Coupling stiffnesses, Nm/rad, shape (n-1,); entry k joins mass k and mass k+1."""
+        return np.array([ld.c for ld in self.loads], dtype=float)
+
+    def damping(self) -> np.ndarray:
+        """Coupling damping, Nm s/rad, shape (n-1,); entry k joins mass k and mass k+1."""
+        return np.array([ld.d for ld in self.loads], dtype=float)
+
+    def backlash(self) -> np.ndarray:
+        """Coupling backlash gaps, rad, shape (n-1,); entry k joins mass k and mass k+1."""
+        return np.array([ld.backlash for ld in self.loads], dtype=float)
+
+    @property
+    def is_linear(self) -> bool:
+        """True if there is no Coulomb friction and no backlash anywhere."""
+        return not (np.any(self.coulomb() != 0.0) or np.any(self.backlash() != 0.0))
+
+    @property
+    def total_inertia(self) -> float:
+        """Sum of all inertias, kg m^2 (the rigid-body inertia seen at low frequency)."""
+        return float(np.sum(self.inertias()))
+
+
+# ----------------------------------------------------------------------------------------------
+# Validation
+# ----------------------------------------------------------------------------------------------
+
+# Each field: (name, required, rule) with rule "pos" (> 0), "nonneg" (>= 0) or a custom tag.
+_MOTOR_FIELDS: tuple[tuple[str, bool, str], ...] = (
+    ("J", True, "pos"),
+    ("kt", True, "pos"),
+    ("R", True, "pos"),
+    ("L", True, "pos"),
+    ("i_max", True, "pos"),
+    ("b", False, "nonneg"),
+    ("coulomb", False, "nonneg"),
+)
+_DRIVE_FIELDS: tuple[tuple[str, bool, str], ...] = (
+    ("current_loop_hz", True, "current_loop_hz"),
+    ("encoder_counts", True, "encoder_counts"),
+    ("dc_bus_v", True, "pos"),
+    ("velocity_noise", False, "nonneg"),
+)
+_LOAD_FIELDS: tuple[tuple[str, bool, str], ...] = (
+    ("J", True, "pos"),
+    ("c", True, "pos"),
+    ("d", True, "nonneg"),
+    ("b", False, "nonneg"),
+    ("coulomb", False, "nonneg"),
+    ("backlash", False, "nonneg"),
+)
+_TOP_KEYS = ("name", "motor", "drive", "load")
+
+
+def _describe(value: Any) -> str:
+    """Type name and value for an error message, e.g. ``"float 1.5"`` or ``"str 'abc'"``."""
+    return f"{type(value).__name__} {value!r}"
+
+
+def _fail(source: str, key: str, rule: str) -> PlantFileError:
+    return PlantFileError(f"{source}: key '{key}': {rule}")
+
+
+def _number(source: str, key: str, value: Any) -> float:
+    """Check that ``value`` is a finite int or float (bool excluded) and return it as float."""
+    # bool is a subclass of int; `true` in a plant file is a mistake, never the number 1.
+    if isinstance(value, bool) or not isinstance(value, int | float):
+        raise _fail(source, key, f"must be a number (got {_describe(value)})")
+    if isinstance(value, float) and not math.isfinite(value):
+        raise _fail(source, key, f"must be finite (got {value!r})")
+    return float(value)
+
+
+def _check_field(source: str, key: str, value: Any, rule: str) -> float | int:
+    if rule == "encoder_counts":
+        # Counts per revolution are a count: a float (even 4096.0) signals a unit mix-up.
+        if isinstance(value, bool) or not isinstance(value, int):
+            raise _fail(source, key, f"must be an integer (got {_describe(value)})")
+        if value < 4:
+            raise _fail(source, key, f"must be >= 4 (got {value!r})")
+        return int(value)
+    x = _number(source, key, value)
+    if rule == "pos":
+        if not x > 0.0:
+            raise _fail(source, key, f"must be > 0 (got {value!r})")
+    elif rule == "nonneg":
+        if not x >= 0.0:
+            raise _fail(source, key, f"must be >= 0 (got {value!r})")
+    elif rule == "current_loop_hz":
+        if not x > 0.0:
+            raise _fail(source, key, f"must be > 0 (got {value!r})")
+        if x > MAX_CURRENT_LOOP_HZ:
+            raise _fail(
+                source,
+                key,
+                f"must be <= {MAX_CURRENT_LOOP_HZ:g} Hz, well below the 16 kHz current sampling "
+                f"(got {value!r})",
+            )
+    else:  # pragma: no cover - programming error in the field tables
+        raise AssertionError(f"unknown rule {rule!r}")
+    return x
+
+
+def _check_table(
+    source: str, key: str, table: Any, fields: tuple[tuple[str, bool, str], ...]
+) -> dict[str, float | int]:
+    """Validate one table against its field list; return the checked values by name."""
+    if not isinstance(table, Mapping):
+        raise _fail(source, key, f"must be a table (got {_describe(table)})")
+    allowed = [name for name, _, _ in fields]
+    for k in table:
+        if k not in allowed:
+            raise _fail(source, f"{key}.{k}", f"unknown key (allowed: {', '.join(allowed)})")
+    out: dict[str, float | int] = {}
+    for name, required, rule in fields:
+        if name not in table:
+            if required:
+                raise _fail(source, f"{key}.{name}", "required key missing")
+            continue
+        out[name] = _check_field(source, f"{key}.{name}", table[name], rule)
+    return out
+
+
+def plant_from_dict(data: Mapping[str, Any], source: str = "<dict>") -> Plant:
+    """Validate a plant given as a mapping (the parsed TOML document) and build a `Plant`.
+
+    Parameters
+    ----------
+    data : Mapping
+        Top-level keys ``name`` (str), ``motor`` (table), ``drive`` (table) and optionally
+        ``load`` (list of 0..7 tables), as in the plant-file schema.
+    source : str
+        Name used in error messages and stored as `Plant.source`.
+
+    Returns
+    -------
+    Plant
+        The validated plant.
+
+    Raises
+    ------
+    PlantFileError
+        On unknown or missing keys, wrong types, non-finite or out-of-range values, more than 7
+        loads or more than 3 couplings with backlash.  The message names `source` and the dotted
+        key, e.g. ``"<dict>: key 'load[1].c': must be > 0 (got 0.0)"``.
+    """
+    if not isinstance(data, Mapping):
+        raise PlantFileError(f"{source}: plant must be a table (got {_describe(data)})")
+    for k in data:
+        if k not in _TOP_KEYS:
+            raise _fail(source, str(k), f"unknown key (allowed: {', '.join(_TOP_KEYS)})")
+    for k in ("name", "motor", "drive"):
+        if k not in data:
+            raise _fail(source, k, "required key missing")
+
+    name = data["name"]
+    if not isinstance(name, str):
+        raise _fail(source, "name", f"must be a string (got {_describe(name)})")
+    if not name.strip():
+        raise _fail(source, "name", f"must not be empty (got {name!r})")
+
+    motor = Motor(**_check_table(source, "motor", data["motor"], _MOTOR_FIELDS))
+    drive = DriveHardware(**_check_table(source, "drive", data["drive"], _DRIVE_FIELDS))
+
+    raw_loads = data.get("load", [])
+    # A single [load] table instead of [[load]] parses as a dict: reject it rather than guess.
+    if isinstance(raw_loads, str | bytes | Mapping) or not isinstance(raw_loads, list | tuple):
+        raise _fail(source, "load", f"must be an array of tables (got {_describe(raw_loads)})")
+    if len(raw_loads) > MAX_LOADS:
+        raise _fail(
+            source,
+            "load",
+            f"at most {MAX_LOADS} entries allowed ({MAX_MASSES} masses with the motor) "
+            f"(got {len(raw_loads)})",
+        )
+    loads = tuple(
+        Load(**_check_table(source, f"load[{i}]", entry, _LOAD_FIELDS)) for i, entry in enumerate(raw_loads)
+    )
+
+    with_backlash = [i for i, ld in enumerate(loads) if ld.backlash > 0.0]
+    if len(with_backlash) > MAX_BACKLASH_COUPLINGS:
+        first_excess = with_backlash[MAX_BACKLASH_COUPLINGS]
+        raise _fail(
+            source,
+            f"load[{first_excess}].backlash",
+            f"at most {MAX_BACKLASH_COUPLINGS} couplings may have backlash > 0 "
+            f"(got {len(with_backlash)}: {', '.join(f'load[{i}]' for i in with_backlash)})",
+        )
+
+    return Plant(name=name, motor=motor, drive=drive, loads=loads, source=source)
+
+
+def load_plant(path: str | os.PathLike[str]) -> Plant:
+    """Read and validate a plant TOML file.
+
+    Parameters
+    ----------
+    path : str or os.PathLike
+        Path of the plant file.
+
+    Returns
+    -------
+    Plant
+        The validated plant; its `source` is ``os.fspath(path)``.
+
+    Raises
+    ------
+    PlantFileError
+        On a TOML syntax error (the message names the file and gives tomllib's message) or any
+        schema violation (see `plant_from_dict`).
+    OSError
+        If the file cannot be read (e.g. `FileNotFoundError`).
+    """
+    source = os.fspath(path)
+    with open(source, "rb") as fh:
+        raw = fh.read()
+    try:
+        data = tomllib.loads(raw.decode("utf-8"))
+    except UnicodeDecodeError as exc:
+        raise PlantFileError(f"{source}: not valid UTF-8 TOML: {exc}") from exc
+    except tomllib.TOMLDecodeError as exc:
+        raise PlantFileError(f"{source}: invalid TOML: {exc}") from exc
+    return plant_from_dict(data, source=source)
+
+
+# ----------------------------------------------------------------------------------------------
+# Linear models
+# ----------------------------------------------------------------------------------------------
+
+
+def _chain_matrix(n: int, coupling: np.ndarray) -> np.ndarray:
+    """Symmetric (n, n) matrix of a chain of couplings: element k joins mass k and mass k+1."""
+    m = np.zeros((n, n))
+    for k, g in enumerate(coupling):
+        m[k, k] += g
+        m[k + 1, k + 1] += g
+        m[k, k + 1] -= g
+        m[k + 1, k] -= g
+    return m
+
+
+def mechanical_state_space(
+    plant: Plant, in_contact: np.ndarray | None = None
+) -> tuple[np.ndarray, np.ndarray, np.ndarray]:
+    """Continuous-time linear model of the mechanics alone.
+
+    The state is ``[theta_0 .. theta_{n-1}, omega_0 .. omega_{n-1}]`` (rad, rad/s), the input the
+    motor air-gap torque on mass 0 (Nm) and the output the motor speed ``omega_0`` (rad/s).  All
+    couplings (c, d) and the viscous friction to ground (b) are included; backlash is ignored
+    (couplings taken as in contact) and Coulomb friction is left out.  The current loop,
+    back-EMF, sampling and encoder are not part of this model.
+
+    Parameters
+    ----------
+    plant : Plant
+        The plant.
+    in_contact : ndarray of bool, shape (n - 1,), optional
+        Which couplings transmit force; False removes a coupling's spring and damper (inside a
+        backlash gap). Default: all in contact.
+
+    Returns
+    -------
+    A : numpy.ndarray
+        System matrix, shape (2n, 2n), 1/s.
+    B : numpy.ndarray
+        Input matrix, shape (2n, 1), (rad/s^2)/Nm in the rows of omega_0.
+    C : numpy.ndarray
+        Output matrix, shape (1, 2n), selecting omega_0.
+    """
+    n = plant.n_masses
+    inv_j = 1.0 / plant.inertias()
+    active = np.ones(n - 1, dtype=bool) if in_contact is None else np.asarray(in_contact, dtype=bool)
+    stiff = _chain_matrix(n, np.where(active, plant.stiffness(), 0.0))
+    damp = _chain_matrix(n, np.where(active, plant.damping(), 0.0)) + np.diag(plant.viscous())
+
+    a = np.zeros((2 * n, 2 * n))
+    a[:n, n:] = np.eye(n)
+    # J omega' = -K theta - (D + B) omega + e_0 T, so divide each row by its mass's inertia.
+    a[n:, :n] = -inv_j[:, None] * stiff
+    a[n:, n:] = -inv_j[:, None] * damp
+    b = np.zeros((2 * n, 1))
+    b[n, 0] = inv_j[0]
+    c = np.zeros((1, 2 * n))
+    c[0, n] = 1.0
+    return a, b, c
+
+
+# ----------------------------------------------------------------------------------------------
+# Two-mass closed form (paper eqs. 1-9)
+# ----------------------------------------------------------------------------------------------
+
+
+@dataclass(frozen=True)
+class TwoMassParameters:
+    """Characteristic quantities of a two-mass system with feedback on the motor.
+
+    Attributes
+    ----------
+    f_AR_hz : float
+        Anti-resonance frequency sqrt(c/J_L)/(2 pi), Hz.
+    f_R_hz : float
+        Resonance frequency sqrt(c (J_L+J_M)/(J_L J_M))/(2 pi), Hz.
+    ratio : float
+        f_R/f_AR = sqrt((J_L+J_M)/J_M), dimensionless.
+    low_freq_gain : float
+        Low-frequency gain J_M/(J_L+J_M) of the compliant factor of V/T, dimensionless.
+    D_Z : float
+        Damping ratio of the anti-resonance zeros, d/(2 sqrt(J_L c)).
+    D_P : float
+        Damping ratio of the resonance poles, d/2 sqrt((J_L+J_M)/(J_L J_M c)).
+    """
+
+    f_AR_hz: float
+    f_R_hz: float
+    ratio: float
+    low_freq_gain: float
+    D_Z: float
+    D_P: float
+
+
+def two_mass_parameters(J_M: float, J_L: float, c: float, d: float) -> TwoMassParameters:
+    """Closed-form resonance data of a two-mass system (paper eqs. 1-9).
+
+    V(s)/T(s) = 1/(J_M s) * J_M/(J_L+J_M) * (J_L s^2 + d s + c) / (J_L J_M/(J_L+J_M) s^2 + d s + c)
+
+    Parameters
+    ----------
+    J_M : float
+        Motor inertia, kg m^2 (> 0).
+    J_L : float
+        Load inertia, kg m^2 (> 0).
+    c : float
+        Coupling stiffness, Nm/rad (> 0).
+    d : float
+        Coupling damping, Nm s/rad (>= 0).
+
+    Returns
+    -------
+    TwoMassParameters
+        f_AR, f_R (Hz), their ratio, the low-frequency gain and the damping ratios D_Z, D_P.
+
+    Raises
+    ------
+    ValueError
+        If an argument is out of range or not finite.
+    """
+    for label, value, positive in (("J_M", J_M, True), ("J_L", J_L, True), ("c", c, True), ("d", d, False)):
+        if not math.isfinite(value) or (value <= 0.0 if positive else value < 0.0):
+            raise ValueError(f"{label} must be {'> 0' if positive else '>= 0'} and finite (got {value!r})")
+    two_pi = 2.0 * math.pi
+    j_sum = J_L + J_M
+    ratio = math.sqrt(j_sum / J_M)
+    return TwoMassParameters(
+        f_AR_hz=math.sqrt(c / J_L) / two_pi,
+        f_R_hz=math.sqrt(c * j_sum / (J_L * J_M)) / two_pi,
+        ratio=ratio,
+        low_freq_gain=J_M / j_sum,
+        D_Z=d / (2.0 * math.sqrt(J_L * c)),
+        D_P=0.5 * d * math.sqrt(j_sum / (J_L * J_M * c)),
+    )
