@@ -5,6 +5,7 @@ from __future__ import annotations
 import argparse
 import json
 import sys
+import time
 from collections.abc import Sequence
 from pathlib import Path
 
@@ -200,6 +201,76 @@ def cmd_demo(args: argparse.Namespace) -> int:
     return 0
 
 
+def _parse_axes(args: argparse.Namespace) -> list[tuple[int, str]]:
+    if not args.axis:
+        return [(args.node_id, args.plant)]
+    axes = []
+    for item in args.axis:
+        node, sep, plant = item.partition(":")
+        if not sep or not node.isdigit():
+            raise ValueError(f"--axis expects ID:PLANT, e.g. 2:plants/rigid-motor.toml (got {item!r})")
+        axes.append((int(node), plant))
+    return axes
+
+
+def cmd_run(args: argparse.Namespace) -> int:
+    import can
+
+    from .emulator import DriveEmulator, EmulatorRack
+
+    scale = parse_pacing(args.pacing)
+    axes = [
+        DriveEmulator.from_plant_file(plant, node_id, args.param_file if len(args.axis) <= 1 else None)
+        for node_id, plant in _parse_axes(args)
+    ]
+    try:
+        bus = can.Bus(interface=args.interface, channel=args.channel, bitrate=args.bitrate)
+    except (can.CanError, OSError, ValueError, ImportError) as error:
+        print(
+            f"drive-emulator: error: cannot open CAN interface {args.interface!r} "
+            f"channel {args.channel!r}: {error}",
+            file=sys.stderr,
+        )
+        return 2
+    rack = EmulatorRack(axes)
+    try:
+        rack.start(bus, "free" if scale is None else scale, args.bitrate)
+        ids = ", ".join(str(axis.node_id) for axis in axes)
+        print(
+            f"drive-emulator: node(s) {ids} on {args.interface}:{args.channel}; Ctrl-C stops", file=sys.stderr
+        )
+        started = time.monotonic()
+        while rack.error is None:
+            time.sleep(0.5)
+            elapsed = time.monotonic() - started
+            stats = rack.pacing_stats
+            parts = []
+            for axis in axes:
+                node = axis.node
+                status = axis.firmware.status()
+                parts.append(
+                    f"#{axis.node_id} {node.cia.state.lower()} {status.velocity:8.2f} rad/s"
+                    + (f" FAULT {','.join(status.faults)}" if status.faults else "")
+                )
+            bits = sum(axis.node.bits_sent for axis in axes)
+            load = bits / max(elapsed, 1e-9) / args.bitrate * 100.0
+            print(
+                "\r"
+                + " | ".join(parts)
+                + f" | bus {load:5.1f} % | overruns {stats.overruns if stats else 0}   ",
+                end="",
+                file=sys.stderr,
+                flush=True,
+            )
+        raise RuntimeError(f"firmware thread stopped: {rack.error}")
+    except KeyboardInterrupt:
+        print("\ndrive-emulator: stopping (drives disabled)", file=sys.stderr)
+        return 0
+    finally:
+        rack.stop()
+        bus.shutdown()
+
+
 def build_parser() -> argparse.ArgumentParser:
     parser = argparse.ArgumentParser(
         prog="drive-emulator", description="A virtual ServoStar-style servo drive."
@@ -221,6 +292,19 @@ def build_parser() -> argparse.ArgumentParser:
     sim.add_argument("--out", required=True, help="output file (.npz)")
     sim.add_argument("--quiet", action="store_true", help="no progress bar")
     sim.set_defaults(func=cmd_simulate)
+
+    run = sub.add_parser("run", help="run the drive(s) as CANopen node(s) on a CAN bus")
+    run.add_argument(
+        "--interface", default="socketcan", help="python-can interface (socketcan, virtual, pcan, ...)"
+    )
+    run.add_argument("--channel", default="vcan0", help="python-can channel")
+    run.add_argument("--node-id", type=int, default=1, help="node id 1..127 (single axis)")
+    run.add_argument("--plant", default=str(DEFAULT_PLANT), help="plant file (single axis)")
+    run.add_argument("--axis", action="append", default=[], metavar="ID:PLANT", help="an axis (repeatable)")
+    run.add_argument("--bitrate", type=float, default=1e6, help="bit rate, bit/s (default 1000000)")
+    run.add_argument("--pacing", default="realtime", help="realtime | free | a scale factor such as 0.25")
+    run.add_argument("--param-file", help="where 0x1010 stores the parameters (default: beside the plant)")
+    run.set_defaults(func=cmd_run)
 
     demo = sub.add_parser("demo", help="offline demonstration on a plant: step, PRBS measurement vs model")
     demo.add_argument("--plant", default=str(DEFAULT_PLANT), help="plant file (default: montech-belt)")

@@ -173,9 +173,10 @@ class Firmware:
             while the excitation runs (the host regenerates the running sequence from them).
         """
         with self._lock:
-            if self.exciting and any(name.startswith("excitation.") for name in changes):
+            locked = [name for name in changes if name.startswith("excitation.")]
+            if self.exciting and locked:
                 raise DeviceStateError(
-                    next(iter(changes)), "excitation settings cannot change while the excitation runs"
+                    locked[0], f"'{locked[0]}': excitation settings cannot change while the excitation runs"
                 )
             self.params.set_many(changes)
             self._apply_parameters()
@@ -274,11 +275,14 @@ class Firmware:
         with self._lock:
             if fault_bit not in FAULT_NAMES:
                 raise ValueError(f"unknown fault bit {fault_bit} (known: {sorted(FAULT_NAMES)})")
+            was_exciting = self.exciting
             self._stop_excitation(k.EXC_END_STOPPED)
             self._si[k.SI_STATE] = k.STATE_FAULT
             self._si[k.SI_FAULTS] |= fault_bit
             self._reset_controllers()
         self._notify("fault")
+        if was_exciting:
+            self._notify("excitation_end")
 
     def command_velocity(self, velocity: float) -> None:
         """Set the velocity command, rad/s, within +-limits.velocity."""
@@ -355,34 +359,19 @@ class Firmware:
         """Call `listener` after each tick that latched a fault or ended the excitation."""
         self._listeners.append(listener)
 
+    def prepare(self) -> None:
+        """Compile (or load from numba's cache) the fixed-step loop now, not in the first tick: done
+        before the drive goes on the bus, so that no CAN request waits for the compiler."""
+        with self._lock:
+            self._run_kernel(0)
+
     def run(self, n_ticks: int) -> None:
         """Advance the firmware by `n_ticks` velocity ticks (n_ticks * Ts_v of drive time)."""
         remaining = int(n_ticks)
         while remaining > 0:
             with self._lock:
                 before = (int(self._si[k.SI_STATE]), int(self._si[k.SI_EXC_ON]))
-                done = k.run_ticks(
-                    remaining,
-                    self._x,
-                    self._ad,
-                    self._bu,
-                    self._bt,
-                    self._gap_coupling,
-                    self._gap_half,
-                    self._gap_stiffness,
-                    self._friction_mass,
-                    self._friction_torque,
-                    self._coef,
-                    self._fstate,
-                    self._excitation_samples,
-                    self._cfg,
-                    self._s,
-                    self._si,
-                    self._rng,
-                    self.recorder.samples,
-                    self.recorder.ticks,
-                )
-                self.recorder.written = int(self._si[k.SI_REC_POS])
+                done = self._run_kernel(remaining)
                 event = self._si[k.SI_EVENTS] != 0
             remaining -= done
             if event:
@@ -390,6 +379,31 @@ class Firmware:
                     self._notify("fault")
                 if before[1] and not self._si[k.SI_EXC_ON]:
                     self._notify("excitation_end")
+
+    def _run_kernel(self, n_ticks: int) -> int:
+        done = k.run_ticks(
+            n_ticks,
+            self._x,
+            self._ad,
+            self._bu,
+            self._bt,
+            self._gap_coupling,
+            self._gap_half,
+            self._gap_stiffness,
+            self._friction_mass,
+            self._friction_torque,
+            self._coef,
+            self._fstate,
+            self._excitation_samples,
+            self._cfg,
+            self._s,
+            self._si,
+            self._rng,
+            self.recorder.samples,
+            self.recorder.ticks,
+        )
+        self.recorder.written = int(self._si[k.SI_REC_POS])
+        return done
 
     def run_for(self, seconds: float) -> None:
         """Advance by `seconds` of drive time (rounded to whole ticks)."""
@@ -443,5 +457,6 @@ class Firmware:
             x = np.asarray(x, dtype=float)
             if x.shape != self._x.shape:
                 raise ValueError(f"plant state must have shape {self._x.shape} (got {x.shape})")
+            # a non-finite state is accepted: the loop latches bad_plant_state on its next tick
+            self._s[k.S_COUNTS_PREV] = np.floor(x[1] * self._cfg[k.CFG_COUNTS_PER_RAD])
             self._x[:] = x
-            self._s[k.S_COUNTS_PREV] = math.floor(x[1] * self._cfg[k.CFG_COUNTS_PER_RAD])

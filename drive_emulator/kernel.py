@@ -143,7 +143,7 @@ def _fault(code: int, si: np.ndarray, s: np.ndarray, x: np.ndarray, fstate: np.n
     x[0] = 0.0
 
 
-@numba.njit(cache=True)
+@numba.njit(cache=True, nogil=True)  # nogil: the CAN threads keep running meanwhile
 def run_ticks(
     n_ticks: int,
     x: np.ndarray,
@@ -318,6 +318,13 @@ def run_ticks(
                 for row in range(x.shape[0]):
                     for k in range(n_fric):
                         x_next[row] += bt_m[row, friction_mass[k]] * tau_f[k]
+                for j in range(n_fric):
+                    # a mass that was at rest and stays stuck does not move at all: static friction
+                    # takes up the torque as it varies within the step, not only its step average
+                    mj = friction_mass[j]
+                    if x[w0 + mj] == 0.0 and abs(tau_f[j]) < friction_torque[j]:
+                        x_next[1 + mj] = x[1 + mj]
+                        x_next[w0 + mj] = 0.0
             x[:] = x_next
             s[S_U_PREV] = u
         s[S_I_REF] = i_cmd

@@ -1,0 +1,578 @@
+"""The drive's CANopen node: the object dictionary on the bus, NMT, heartbeat, EMCY, CiA 402, streaming.
+
+Built on the ``canopen`` library's ``LocalNode`` (SDO server, NMT slave, heartbeat producer, EMCY
+producer) with the object dictionary generated from the parameter table (``object_dictionary``). This
+module adds what a servo drive does on top:
+
+- every manufacturer object reads and writes the firmware's parameter table; a refused write answers
+  with the CiA 301 abort code of the reason and changes nothing;
+- CiA 402 device control (``cia402``), profile velocity mode, target / actual velocity, actual current;
+- EMCY on every latched fault, with the CiA code and the error register; EMCY 0x0000 on fault reset;
+- a heartbeat consumer (0x1016) for the commissioning host: when its heartbeat stops while the drive
+  is enabled, exciting or in a commissioning session, the drive stops the excitation, restores the
+  session's snapshot and latches the fault ``host_heartbeat_lost`` (EMCY 0x8130);
+- the commissioning session (0x2100): open snapshots the tunable parameters, commit keeps, abort
+  restores;
+- the sample stream (0x2120, frames of ``stream``) and TPDO1 (statusword, velocity actual);
+- store (0x1010 "save") and restore defaults (0x1011 "load") to a parameter file, written atomically.
+
+Received frames are handled on python-can's notifier thread; they reach the firmware through its lock,
+that is between two velocity ticks. ``service()`` is called by the firmware thread between chunks.
+"""
+
+from __future__ import annotations
+
+import contextlib
+import json
+import logging
+import os
+import struct
+import tempfile
+import threading
+import time
+from collections.abc import Callable
+from pathlib import Path
+
+import can
+import canopen
+from canopen.sdo import SdoAbortedError, SdoServer
+from canopen.sdo.constants import (
+    ABORT_GENERAL_ERROR,
+    ABORT_INVALID_VALUE,
+    ABORT_STORE_APPLICATION,
+    ABORT_VALUE_TOO_HIGH,
+    ABORT_VALUE_TOO_LOW,
+    ABORT_WRITE_READONLY,
+)
+
+from . import cia402
+from . import kernel as k
+from .firmware import EXCITATION_END_NAMES, CommandError, DriveStatus, Firmware
+from .object_dictionary import (
+    build_object_dictionary,
+    decode_value,
+    encode_value,
+    parameter_addresses,
+    velocity_from_bus,
+    velocity_to_bus,
+)
+from .params import (
+    DeviceStateError,
+    ParameterError,
+    ParameterRangeError,
+    ReadOnlyParameterError,
+)
+from .stream import frame_bits_worst_case, pack_current_frames, pack_velocity_frames, stream_bus_load
+
+logger = logging.getLogger(__name__)
+
+ABORT_WRONG_STATE = 0x0800_0022  # data cannot be transferred because of the present device state
+SIGNATURE_SAVE = 0x65766173  # "save" little-endian
+SIGNATURE_LOAD = 0x64616F6C  # "load"
+PROFILE_VELOCITY_MODE = 3
+TPDO1_PERIOD_TICKS = 40  # statusword + velocity actual every 10 ms of drive time
+MAX_STREAM_BUS_SHARE = 0.60
+STREAM_DECIMATIONS = (1, 2, 4, 8)
+
+# EMCY per fault bit: (CiA error code, error register bits besides bit 0 "generic")
+EMCY_CODES = {
+    k.FAULT_OVERSPEED: (0x8400, 1 << 5),  # velocity speed controller; device profile specific
+    k.FAULT_CURRENT_CLAMP: (0x2310, 1 << 1),  # continuous over-current at the outputs; current
+    k.FAULT_BAD_STATE: (0x6100, 1 << 7),  # internal software; manufacturer specific
+    k.FAULT_HOST_HEARTBEAT: (0x8130, 1 << 4),  # life guard / heartbeat error; communication
+}
+EXCITATION_END_CODES = {name: code for code, name in EXCITATION_END_NAMES.items()}
+SESSION_CLOSED, SESSION_OPEN = 0, 1
+SESSION_NONE, SESSION_CMD_OPEN, SESSION_CMD_COMMIT, SESSION_CMD_ABORT = 0, 1, 2, 3
+
+
+class RobustSdoServer(SdoServer):
+    """canopen's SDO server, hardened for garbage on the bus: frames of the wrong length are ignored,
+    an abort before any transfer names index 0, and nothing raises into the receive thread."""
+
+    def on_request(self, can_id: int, data: bytes, timestamp: float) -> None:
+        if len(data) != 8:  # CiA 301: SDO frames always carry 8 bytes
+            return
+        try:
+            super().on_request(can_id, data, timestamp)
+        except Exception:  # noqa: BLE001 - a malformed request must never stop the node
+            logger.debug("SDO request dropped", exc_info=True)
+
+    def abort(self, abort_code: int = ABORT_GENERAL_ERROR) -> None:
+        if self._index is None:
+            self._index, self._subindex = 0, 0
+        super().abort(abort_code)
+
+
+def _abort_for(error: Exception) -> int:
+    if isinstance(error, ReadOnlyParameterError):
+        return ABORT_WRITE_READONLY
+    if isinstance(error, DeviceStateError | CommandError):
+        return ABORT_WRONG_STATE
+    if isinstance(error, ParameterRangeError) and error.too_high is not None:
+        return ABORT_VALUE_TOO_HIGH if error.too_high else ABORT_VALUE_TOO_LOW
+    return ABORT_INVALID_VALUE
+
+
+class DriveNode:
+    """One axis on the bus: `firmware` as CANopen node `node_id` on `network`.
+
+    Parameters
+    ----------
+    firmware : Firmware
+    node_id : int
+        1..127.
+    network : canopen.Network
+        Connected network shared by all axes of the process.
+    param_file : Path | None
+        Where 0x1010 stores the tunable parameters; loaded at boot when it exists.
+    bitrate : float
+        The bus bit rate, bit/s, for the bus-load limit of the stream and the status figures.
+    """
+
+    def __init__(
+        self,
+        firmware: Firmware,
+        node_id: int,
+        network: canopen.Network,
+        param_file: Path | None = None,
+        bitrate: float = 1e6,
+    ) -> None:
+        if not 1 <= node_id <= 127:
+            raise ValueError(f"node id {node_id} is out of range [1, 127]")
+        self.firmware = firmware
+        self.node_id = node_id
+        self.network = network
+        self.param_file = Path(param_file) if param_file is not None else None
+        self.bitrate = float(bitrate)
+        self.od = build_object_dictionary(firmware.plant, node_id)
+        self.local = canopen.LocalNode(node_id, self.od)
+        self.local.sdo = RobustSdoServer(0x600 + node_id, 0x580 + node_id, self.local)
+        self.local.add_read_callback(self._on_read)
+        self.local.add_write_callback(self._on_write)
+        self._lock = threading.RLock()
+        self.cia = cia402.Cia402StateMachine()
+        self._mode = PROFILE_VELOCITY_MODE
+        self._target_velocity = 0.0
+        self._error_code = 0
+        self._last_error = ""
+        self._params_at = {
+            (address.index, address.subindex): firmware.params.spec(name)
+            for name, address in parameter_addresses(firmware.params.specs).items()
+        }
+        self._readers: dict[tuple[int, int], Callable[[], object]] = {}
+        self._writers: dict[tuple[int, int], Callable[[object], None]] = {}
+        self._register_objects()
+        # host heartbeat consumer
+        self._consumer_id = 0
+        self._consumer_time_s = 0.0
+        self._host_last_seen: float | None = None
+        # commissioning session
+        self._session_snapshot: dict | None = None
+        # excitation
+        self._excitation_start_tick = 0
+        # stream
+        self._stream_enabled = False
+        self._stream_decimation = 1
+        self._stream_current = False
+        self._cursor = firmware.recorder.written
+        self.frames_sent = 0
+        self.send_buffer_full = 0
+        self.recorder_overflow = 0
+        self._bits_sent = 0
+        self._next_tpdo1_tick = 0
+        firmware.add_listener(self._on_firmware_event)
+        network.add_node(self.local)
+        network.subscribe(0x200 + node_id, self._on_rpdo1)
+        network.subscribe(0, self._on_nmt)
+
+    # ------------------------------------------------------------------ boot and shutdown
+    def boot(self) -> None:
+        """Load the stored parameters (if any), send the boot-up message, enter pre-operational."""
+        self._load_param_file()
+        self.local.nmt.send_command(0x82)  # reset communication: state initialising, boot-up sent
+        self.local.nmt.send_command(0x80)  # pre-operational, heartbeat producer starts (0x1017)
+
+    def shutdown(self) -> None:
+        """Disable the drive, send the final heartbeat state, leave the network."""
+        with self._lock:
+            self.firmware.disable()
+            self.cia.state = cia402.SWITCH_ON_DISABLED
+        self.local.nmt.stop_heartbeat()
+        with contextlib.suppress(can.CanError):
+            self.network.send_message(0x700 + self.node_id, [self.local.nmt._state])  # last heartbeat
+        self.network.unsubscribe(0x200 + self.node_id, self._on_rpdo1)
+        self.network.unsubscribe(0, self._on_nmt)
+        if self._consumer_id:
+            self.network.unsubscribe(0x700 + self._consumer_id, self._on_host_heartbeat)
+        self.local.remove_network()
+        self.network.nodes.pop(self.node_id, None)
+
+    @property
+    def nmt_state(self) -> str:
+        return self.local.nmt.state
+
+    # ------------------------------------------------------------------ object access
+    def _register_objects(self) -> None:
+        fw = self.firmware
+        r, w = self._readers, self._writers
+        r[(0x1001, 0)] = self._error_register
+        r[(0x603F, 0)] = lambda: self._error_code
+        r[(0x6040, 0)] = lambda: self.cia.controlword
+        w[(0x6040, 0)] = self._write_controlword
+        r[(0x6041, 0)] = self.statusword
+        r[(0x6060, 0)] = lambda: self._mode
+        w[(0x6060, 0)] = self._write_mode
+        r[(0x6061, 0)] = lambda: self._mode
+        r[(0x606C, 0)] = lambda: velocity_to_bus(fw.status().velocity)
+        r[(0x6078, 0)] = lambda: round(1000.0 * fw.status().current / fw.plant.motor.i_max)
+        r[(0x60FF, 0)] = lambda: velocity_to_bus(self._target_velocity)
+        w[(0x60FF, 0)] = self._write_target_velocity
+        r[(0x607F, 0)] = lambda: velocity_to_bus(float(fw.get("limits.velocity")))
+        w[(0x607F, 0)] = lambda raw: self._set_parameters({"limits.velocity": velocity_from_bus(int(raw))})
+        r[(0x1010, 1)] = lambda: 1  # saves on command
+        w[(0x1010, 1)] = self._write_store
+        r[(0x1011, 1)] = lambda: 1
+        w[(0x1011, 1)] = self._write_restore
+        r[(0x1016, 1)] = lambda: (self._consumer_id << 16) | round(self._consumer_time_s * 1000)
+        w[(0x1016, 1)] = self._write_consumer
+        r[(0x2100, 1)] = lambda: SESSION_NONE
+        w[(0x2100, 1)] = self._write_session
+        r[(0x2100, 2)] = lambda: SESSION_OPEN if self._session_snapshot is not None else SESSION_CLOSED
+        r[(0x2110, 1)] = lambda: int(fw.exciting)
+        w[(0x2110, 1)] = self._write_excitation
+        r[(0x2110, 2)] = lambda: int(fw.exciting)
+        r[(0x2110, 3)] = lambda: EXCITATION_END_CODES[fw.status().excitation_end]
+        r[(0x2110, 4)] = lambda: self._excitation_start_tick & 0xFFFFFFFF
+        r[(0x2120, 1)] = lambda: int(self._stream_enabled)
+        w[(0x2120, 1)] = lambda raw: self._configure_stream(enabled=bool(raw))
+        r[(0x2120, 2)] = lambda: self._stream_decimation
+        w[(0x2120, 2)] = lambda raw: self._configure_stream(decimation=int(raw))
+        r[(0x2120, 3)] = lambda: int(self._stream_current)
+        w[(0x2120, 3)] = lambda raw: self._configure_stream(include_current=bool(raw))
+        r[(0x2120, 4)] = lambda: self.frames_sent & 0xFFFFFFFF
+        r[(0x2120, 5)] = lambda: self.send_buffer_full & 0xFFFFFFFF
+        r[(0x2130, 1)] = lambda: {"disabled": 0, "enabled": 1, "fault": 2}[fw.status().state]
+        r[(0x2130, 2)] = lambda: fw.status().fault_bits
+        r[(0x2130, 3)] = lambda: fw.status().tick & 0xFFFFFFFF
+        r[(0x2130, 4)] = lambda: self._last_error[:255] or "none"
+
+    def _on_read(self, index: int, subindex: int, od: object) -> object | None:
+        spec = self._params_at.get((index, subindex))
+        if spec is not None:
+            return encode_value(spec, self.firmware.get(spec.name))
+        reader = self._readers.get((index, subindex))
+        return reader() if reader is not None else None
+
+    def _on_write(
+        self, index: int, subindex: int, od: canopen.objectdictionary.ODVariable, data: bytes
+    ) -> None:
+        key = (index, subindex)
+        spec = self._params_at.get(key)
+        writer = self._writers.get(key)
+        if spec is None and writer is None:
+            return  # plain stored objects (0x1017 is handled by canopen's NMT slave)
+        try:
+            raw = od.decode_raw(data)
+        except Exception:  # noqa: BLE001 - undecodable bytes of the right length
+            raise SdoAbortedError(ABORT_INVALID_VALUE) from None
+        with self._lock:
+            try:
+                if spec is not None:
+                    self._set_parameters({spec.name: decode_value(spec, raw)})
+                else:
+                    writer(raw)
+            except SdoAbortedError:
+                raise
+            except (ParameterError, CommandError, ValueError) as error:
+                self._last_error = str(error)
+                raise SdoAbortedError(_abort_for(error)) from None
+
+    def _set_parameters(self, changes: dict) -> None:
+        self.firmware.set_parameters(changes)
+
+    # ------------------------------------------------------------------ CiA 402
+    def statusword(self) -> int:
+        status = self.firmware.status()
+        limit = status.clamp_ticks > 0
+        reached = abs(status.velocity - self._target_velocity) < 0.01 * max(1.0, abs(self._target_velocity))
+        return self.cia.statusword(internal_limit=limit, target_reached=reached)
+
+    def _write_controlword(self, raw: object) -> None:
+        was_powered = self.cia.powered
+        self.cia.controlword_written(int(raw))
+        if self.cia.fault_reset_requested:
+            self.cia.fault_reset_requested = False
+            self.firmware.clear_faults()
+            self._error_code = 0
+            self.local.emcy.reset(0)
+        if self.cia.powered and not was_powered:
+            try:
+                self.firmware.enable()
+            except CommandError:
+                self.cia.fault()
+                raise
+            self.firmware.command_velocity(self._target_velocity)
+        elif was_powered and not self.cia.powered:
+            self.firmware.disable()
+        if self.cia.state == cia402.QUICK_STOP_ACTIVE:
+            self.firmware.command_velocity(0.0)
+
+    def _write_mode(self, raw: object) -> None:
+        if int(raw) != PROFILE_VELOCITY_MODE:
+            raise ParameterRangeError(
+                "modes_of_operation", f"mode {int(raw)} is not supported (only 3, profile velocity)", None
+            )
+        self._mode = PROFILE_VELOCITY_MODE
+
+    def _write_target_velocity(self, raw: object) -> None:
+        velocity = velocity_from_bus(int(raw))
+        limit = float(self.firmware.get("limits.velocity"))
+        if abs(velocity) > limit:
+            raise ParameterRangeError(
+                "target_velocity",
+                f"target velocity {velocity:g} rad/s is out of range [-{limit:g}, {limit:g}] rad/s",
+                velocity > 0,
+            )
+        self._target_velocity = velocity
+        if self.cia.state == cia402.OPERATION_ENABLED:
+            self.firmware.command_velocity(velocity)
+
+    def _error_register(self) -> int:
+        bits = self.firmware.status().fault_bits
+        register = 0
+        for bit, (_, reg) in EMCY_CODES.items():
+            if bits & bit:
+                register |= 1 | reg
+        return register
+
+    def _on_firmware_event(self, event: str, status: DriveStatus) -> None:
+        if event == "fault":
+            with self._lock:
+                self.cia.fault()
+            register = self._error_register()
+            for bit, (code, _) in EMCY_CODES.items():
+                if status.fault_bits & bit:
+                    self._error_code = code
+                    payload = struct.pack("<BI", status.fault_bits & 0xFF, status.tick & 0xFFFFFFFF)
+                    try:
+                        self.local.emcy.send(code, register, payload)
+                    except can.CanError:
+                        self.send_buffer_full += 1
+
+    # ------------------------------------------------------------------ store / restore
+    def _write_store(self, raw: object) -> None:
+        if int(raw) != SIGNATURE_SAVE:
+            raise SdoAbortedError(ABORT_STORE_APPLICATION)
+        self.save_parameters()
+
+    def _write_restore(self, raw: object) -> None:
+        if int(raw) != SIGNATURE_LOAD:
+            raise SdoAbortedError(ABORT_STORE_APPLICATION)
+        defaults = {spec.name: spec.default for spec in self.firmware.params.specs if spec.writable}
+        self.firmware.set_parameters(defaults)
+        self.save_parameters()
+
+    def save_parameters(self) -> None:
+        """Write the tunable parameters to the parameter file, atomically (temp file + rename)."""
+        if self.param_file is None:
+            raise SdoAbortedError(ABORT_STORE_APPLICATION)
+        content = {
+            "schema": "servostar-emu.params/1",
+            "node_id": self.node_id,
+            "plant": self.firmware.plant.name,
+            "parameters": self.firmware.params.as_dict(writable_only=True),
+        }
+        self.param_file.parent.mkdir(parents=True, exist_ok=True)
+        fd, tmp = tempfile.mkstemp(dir=self.param_file.parent, prefix=self.param_file.name, suffix=".tmp")
+        try:
+            with os.fdopen(fd, "w") as handle:
+                json.dump(content, handle, indent=2)
+                handle.flush()
+                os.fsync(handle.fileno())
+            os.replace(tmp, self.param_file)
+        except BaseException:
+            Path(tmp).unlink(missing_ok=True)
+            raise
+
+    def _load_param_file(self) -> None:
+        if self.param_file is None or not self.param_file.exists():
+            return
+        try:
+            content = json.loads(self.param_file.read_text())
+            values = content["parameters"]
+            self.firmware.set_parameters(values)
+        except (OSError, ValueError, KeyError, TypeError) as error:
+            raise ValueError(f"{self.param_file}: cannot load the stored parameters: {error}") from None
+
+    # ------------------------------------------------------------------ host heartbeat
+    def _write_consumer(self, raw: object) -> None:
+        value = int(raw)
+        producer, time_ms = (value >> 16) & 0xFF, value & 0xFFFF
+        if producer == self.node_id or producer > 127:
+            raise ParameterRangeError("consumer_heartbeat", f"producer node id {producer} is not valid", None)
+        if self._consumer_id:
+            self.network.unsubscribe(0x700 + self._consumer_id, self._on_host_heartbeat)
+        self._consumer_id = producer
+        self._consumer_time_s = time_ms / 1000.0
+        self._host_last_seen = None  # monitoring starts with the first heartbeat received
+        if producer and time_ms:
+            self.network.subscribe(0x700 + producer, self._on_host_heartbeat)
+
+    def _on_host_heartbeat(self, can_id: int, data: bytes, timestamp: float) -> None:
+        self._host_last_seen = time.monotonic()
+
+    def _check_host_heartbeat(self, now: float) -> None:
+        last = self._host_last_seen
+        if last is None or self._consumer_time_s <= 0 or now - last <= self._consumer_time_s:
+            return
+        self._host_last_seen = None  # one reaction per loss; monitoring resumes with the next heartbeat
+        with self._lock:
+            status = self.firmware.status()
+            in_session = self._session_snapshot is not None
+            if not (status.state == "enabled" or status.exciting or in_session):
+                return
+            logger.warning("node %d: host heartbeat lost, disabling", self.node_id)
+            self.firmware.stop_excitation()
+            if in_session:
+                self._restore_session()
+            self.firmware.raise_fault(k.FAULT_HOST_HEARTBEAT)
+
+    # ------------------------------------------------------------------ commissioning session
+    def _write_session(self, raw: object) -> None:
+        command = int(raw)
+        if command == SESSION_CMD_OPEN:
+            self._session_snapshot = self.firmware.params.as_dict(writable_only=True)
+        elif command in (SESSION_CMD_COMMIT, SESSION_CMD_ABORT):
+            if self._session_snapshot is None:
+                raise DeviceStateError("session", "no commissioning session is open")
+            if command == SESSION_CMD_ABORT:
+                self._restore_session()
+            self._session_snapshot = None
+        elif command != SESSION_NONE:
+            raise ParameterRangeError("session", f"session command {command} is not 0..3", None)
+
+    def _restore_session(self) -> None:
+        assert self._session_snapshot is not None
+        self.firmware.stop_excitation()  # the excitation settings cannot change while it runs
+        self.firmware.set_parameters(self._session_snapshot)
+        self._session_snapshot = None
+
+    # ------------------------------------------------------------------ excitation and stream
+    def _write_excitation(self, raw: object) -> None:
+        if int(raw):
+            self.firmware.start_excitation()
+            self._excitation_start_tick = self.firmware.status().tick
+        else:
+            self.firmware.stop_excitation()
+
+    def _configure_stream(
+        self, enabled: bool | None = None, decimation: int | None = None, include_current: bool | None = None
+    ) -> None:
+        new_decimation = self._stream_decimation if decimation is None else decimation
+        new_current = self._stream_current if include_current is None else include_current
+        if new_decimation not in STREAM_DECIMATIONS:
+            raise ParameterRangeError(
+                "stream.decimation", f"decimation {new_decimation} is not 1, 2, 4 or 8", None
+            )
+        load = stream_bus_load(self.bitrate, new_decimation, new_current)
+        if load > MAX_STREAM_BUS_SHARE:
+            raise ParameterRangeError(
+                "stream",
+                f"the stream would load the {self.bitrate / 1e3:g} kbit/s bus to {load * 100:.0f} % "
+                f"(at most {MAX_STREAM_BUS_SHARE * 100:.0f} %): raise the decimation",
+                None,
+            )
+        if enabled and not self._stream_enabled:
+            self._cursor = self.firmware.recorder.written  # stream from now on
+        self._stream_decimation = new_decimation
+        self._stream_current = new_current
+        if enabled is not None:
+            self._stream_enabled = enabled
+
+    def _on_rpdo1(self, can_id: int, data: bytes, timestamp: float) -> None:
+        if self.local.nmt.state != "OPERATIONAL" or len(data) < 6:
+            return
+        controlword, target = struct.unpack_from("<Hi", data)
+        with self._lock:
+            try:
+                self._write_target_velocity(target)
+                self._write_controlword(controlword)
+            except (ParameterError, CommandError) as error:
+                self._last_error = str(error)
+
+    def _on_nmt(self, can_id: int, data: bytes, timestamp: float) -> None:
+        if len(data) < 2 or data[1] not in (0, self.node_id):
+            return
+        if data[0] == 0x81:  # reset node: reload the stored parameters, boot again
+            with self._lock:
+                self.firmware.disable()
+                self.cia.state = cia402.SWITCH_ON_DISABLED
+            try:
+                self._load_param_file()
+            except ValueError as error:
+                self._last_error = str(error)
+            self.local.nmt.send_command(0x82)
+            self.local.nmt.send_command(0x80)
+        elif data[0] == 0x82:
+            self.local.nmt.send_command(0x82)
+            self.local.nmt.send_command(0x80)
+        elif data[0] == 0x02 and self.cia.powered:  # NMT stop: no more control over the bus
+            with self._lock:
+                self.firmware.disable()
+                self.cia.state = cia402.SWITCH_ON_DISABLED
+
+    def _send(self, messages: list[can.Message]) -> None:
+        bus = self.network.bus
+        with self.network.send_lock:
+            for message in messages:
+                try:
+                    bus.send(message, timeout=0.001)
+                except can.CanError:  # e.g. SocketCAN ENOBUFS: count it, keep the firmware running
+                    self.send_buffer_full += 1
+                    continue
+                self.frames_sent += 1
+                self._bits_sent += frame_bits_worst_case(len(message.data))
+
+    def service(self) -> None:
+        """Between chunks: host watchdog, the stream and TPDO1 (OPERATIONAL only)."""
+        self._check_host_heartbeat(time.monotonic())
+        signals, self._cursor, lost = self.firmware.recorder.read_since(self._cursor)
+        self.recorder_overflow += lost
+        if self.local.nmt.state != "OPERATIONAL" or len(signals) == 0:
+            return
+        messages: list[can.Message] = []
+        if self._stream_enabled:
+            keep = signals.tick % self._stream_decimation == 0
+            ticks = signals.tick[keep]
+            velocity = pack_velocity_frames(ticks, signals.e[keep], signals.v[keep])
+            current = (
+                pack_current_frames(ticks, signals.i_cmd[keep], signals.i[keep])
+                if self._stream_current
+                else None
+            )
+            for j in range(ticks.size):
+                messages.append(
+                    can.Message(
+                        arbitration_id=0x280 + self.node_id, data=velocity[j].tobytes(), is_extended_id=False
+                    )
+                )
+                if current is not None:
+                    messages.append(
+                        can.Message(
+                            arbitration_id=0x380 + self.node_id,
+                            data=current[j].tobytes(),
+                            is_extended_id=False,
+                        )
+                    )
+        last_tick = int(signals.tick[-1])
+        if last_tick >= self._next_tpdo1_tick:
+            self._next_tpdo1_tick = last_tick + TPDO1_PERIOD_TICKS
+            data = struct.pack("<Hi", self.statusword(), velocity_to_bus(float(signals.v[-1])))
+            messages.append(can.Message(arbitration_id=0x180 + self.node_id, data=data, is_extended_id=False))
+        if messages:
+            self._send(messages)
+
+    @property
+    def bits_sent(self) -> int:
+        return self._bits_sent

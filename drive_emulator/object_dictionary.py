@@ -1,0 +1,690 @@
+"""The drive's CAN object dictionary (CiA 301 / CiA 402 subset), generated from the parameter table.
+
+The dictionary is a ``canopen.objectdictionary.ObjectDictionary``; the CAN node (server) and the host
+(client, ``canopen.RemoteNode``) both use it, the host through the EDS file (CiA 306) that ``main``
+writes to ``dbc/servostar-emu.eds``.
+
+Index layout
+------------
+Standard objects (CiA 301 communication profile, CiA 402 drive profile)::
+
+    0x1000       device type            UNSIGNED32 ro  0x00020192 (CiA 402, servo drive)
+    0x1001       error register         UNSIGNED8  ro
+    0x1008       device name            VISIBLE_STRING const (longer than 4 bytes: segmented upload)
+    0x1009       hardware version       VISIBLE_STRING const
+    0x100A       software version       VISIBLE_STRING const
+    0x1010 sub1  store parameters       UNSIGNED32 rw  write "save" to store all
+    0x1011 sub1  restore defaults       UNSIGNED32 rw  write "load" to restore all
+    0x1016 sub1  consumer heartbeat     UNSIGNED32 rw  bits 16-23 producer node id, bits 0-15 time in ms
+    0x1017       producer heartbeat     UNSIGNED16 rw  ms, default 100
+    0x1018 sub1-4 identity              UNSIGNED32 ro  vendor id, product code, revision, serial number
+    0x603F       error code             UNSIGNED16 ro
+    0x6040       controlword            UNSIGNED16 rw
+    0x6041       statusword             UNSIGNED16 ro
+    0x6060       modes of operation     INTEGER8   rw  default 3 (profile velocity)
+    0x6061       modes display          INTEGER8   ro
+    0x606C       velocity actual value  INTEGER32  ro  bus velocity unit (below)
+    0x6078       current actual value   INTEGER16  ro  per mille of rated current
+    0x607F       max profile velocity   UNSIGNED32 rw  bus velocity unit
+    0x60FF       target velocity        INTEGER32  rw  bus velocity unit
+
+Bus velocity unit (S300 convention): encoder increments per 250 us at 2^20 counts/rev, so
+1 unit = 2 pi / 2^20 / 250e-6 rad/s (about 0.024 rad/s), whatever the plant's encoder resolution.
+
+Manufacturer objects generated from the parameter table: one RECORD per parameter group (the part of
+the name before the first dot, see ``GROUP_INDEX``), sub0 = highest subindex (UNSIGNED8 const), the
+fields from sub1 in table order, named by the part after the dot::
+
+    0x2000 velocity_loop   0x2011..0x2014 filter1..filter4   0x2020 excitation   0x2030 limits
+    0x2040 motor           0x2041 encoder                    0x2042 drive        0x2043 current_loop
+
+float rows are REAL32, int rows INTEGER32, choice rows UNSIGNED8 (the position in ``choices``).
+A group missing from ``GROUP_INDEX`` is an error at build time, so new groups are placed deliberately.
+Appending a row to a group appends a subindex; inserting one in the middle moves the later subindices.
+
+Manufacturer session and stream objects (defined by the CAN node)::
+
+    0x2100 session             1 command UNSIGNED8 wo (0 none, 1 open, 2 commit, 3 abort), 2 state ro
+    0x2110 excitation_control  1 command UNSIGNED8 wo (0 stop, 1 start), 2 running ro, 3 end reason ro,
+                               4 start tick UNSIGNED32 ro (the tick of the excitation's first sample)
+    0x2120 stream              1 enable rw, 2 decimation rw (1, 2, 4, 8), 3 include current rw,
+                               4 frames sent UNSIGNED32 ro, 5 send buffer full count UNSIGNED32 ro
+    0x2130 drive_status        1 state UNSIGNED8 ro, 2 faults UNSIGNED32 ro, 3 tick UNSIGNED32 ro,
+                               4 last error VISIBLE_STRING ro (why the last refused write was refused)
+"""
+
+from __future__ import annotations
+
+import argparse
+import configparser
+import io
+import math
+import re
+import struct
+from collections.abc import Iterable, Mapping
+from dataclasses import dataclass, field
+from datetime import datetime
+from pathlib import Path
+
+import canopen
+from canopen.objectdictionary import ObjectDictionary, ODArray, ODRecord, ODVariable
+from canopen.objectdictionary import datatypes as dt
+
+from .params import ParameterRangeError, ParameterSpec, ParameterTypeError, parameter_table
+from .plant import Plant, load_plant
+
+GROUP_INDEX: dict[str, int] = {
+    "velocity_loop": 0x2000,
+    "filter1": 0x2011,
+    "filter2": 0x2012,
+    "filter3": 0x2013,
+    "filter4": 0x2014,
+    "excitation": 0x2020,
+    "limits": 0x2030,
+    "motor": 0x2040,
+    "encoder": 0x2041,
+    "drive": 0x2042,
+    "current_loop": 0x2043,
+}
+"""Object index of each parameter group's RECORD."""
+
+DEVICE_TYPE_CIA402_SERVO = 0x00020192
+"""0x1000: device profile 402 (low word), type servo drive (0x0002 in the high word)."""
+DEVICE_NAME = "ServoStar-emu virtual servo drive (velocity loop tuning)"
+HARDWARE_VERSION = "virtual"
+SOFTWARE_VERSION = "0.1.0"
+VENDOR_NAME = "servo-commissioning"
+PRODUCT_NAME = "ServoStar-emu"
+VENDOR_ID = 0x00000000  # no CiA-assigned vendor id: an emulator must not pose as a real vendor
+PRODUCT_CODE = 0x00000300
+REVISION_NUMBER = 0x00010000  # major revision 1 (high word), minor 0 (low word)
+SERIAL_NUMBER = 0x00000001
+BAUD_RATES = (125_000, 250_000, 500_000, 1_000_000)
+"""Bit rates the drive supports, bit/s (DeviceInfo BaudRate_*)."""
+N_RX_PDO = 4
+N_TX_PDO = 4
+HEARTBEAT_PRODUCER_MS = 100
+MODE_PROFILE_VELOCITY = 3
+STORE_SIGNATURE = int.from_bytes(b"save", "little")
+"""Value written to 0x1010 sub1 to store all parameters (the ASCII bytes "save" in bus order)."""
+RESTORE_SIGNATURE = int.from_bytes(b"load", "little")
+"""Value written to 0x1011 sub1 to restore all default parameters."""
+STREAM_DECIMATIONS = (1, 2, 4, 8)
+
+BUS_ENCODER_COUNTS = 2**20
+BUS_VELOCITY_PERIOD_S = 250e-6
+VELOCITY_UNIT_RAD_S = 2.0 * math.pi / BUS_ENCODER_COUNTS / BUS_VELOCITY_PERIOD_S
+"""One bus velocity unit (0x606C, 0x607F, 0x60FF) in rad/s: one increment of 2^20 per 250 us."""
+
+_INT32_RANGE = (-(2**31), 2**31 - 1)
+_REAL32_MAX = struct.unpack("<f", b"\xff\xff\x7f\x7f")[0]
+_SUB0_NAME = "Highest sub-index supported"
+
+
+@dataclass(frozen=True)
+class ObjectAddress:
+    """Where an object lives: index, subindex and the parameter-table row it carries.
+
+    Attributes
+    ----------
+    index, subindex : int
+    parameter : str or None
+        Name of the parameter-table row, None for a standard or session object.
+    """
+
+    index: int
+    subindex: int
+    parameter: str | None = None
+
+
+# Addresses of the standard and session objects, for the node and the host.
+DEVICE_TYPE = ObjectAddress(0x1000, 0)
+ERROR_REGISTER = ObjectAddress(0x1001, 0)
+MANUFACTURER_DEVICE_NAME = ObjectAddress(0x1008, 0)
+MANUFACTURER_HARDWARE_VERSION = ObjectAddress(0x1009, 0)
+MANUFACTURER_SOFTWARE_VERSION = ObjectAddress(0x100A, 0)
+STORE_PARAMETERS = ObjectAddress(0x1010, 1)
+RESTORE_DEFAULT_PARAMETERS = ObjectAddress(0x1011, 1)
+CONSUMER_HEARTBEAT_TIME = ObjectAddress(0x1016, 1)
+PRODUCER_HEARTBEAT_TIME = ObjectAddress(0x1017, 0)
+IDENTITY_VENDOR_ID = ObjectAddress(0x1018, 1)
+IDENTITY_PRODUCT_CODE = ObjectAddress(0x1018, 2)
+IDENTITY_REVISION = ObjectAddress(0x1018, 3)
+IDENTITY_SERIAL = ObjectAddress(0x1018, 4)
+ERROR_CODE = ObjectAddress(0x603F, 0)
+CONTROLWORD = ObjectAddress(0x6040, 0)
+STATUSWORD = ObjectAddress(0x6041, 0)
+MODES_OF_OPERATION = ObjectAddress(0x6060, 0)
+MODES_OF_OPERATION_DISPLAY = ObjectAddress(0x6061, 0)
+VELOCITY_ACTUAL_VALUE = ObjectAddress(0x606C, 0)
+CURRENT_ACTUAL_VALUE = ObjectAddress(0x6078, 0)
+MAX_PROFILE_VELOCITY = ObjectAddress(0x607F, 0)
+TARGET_VELOCITY = ObjectAddress(0x60FF, 0)
+SESSION_COMMAND = ObjectAddress(0x2100, 1)
+SESSION_STATE = ObjectAddress(0x2100, 2)
+EXCITATION_COMMAND = ObjectAddress(0x2110, 1)
+EXCITATION_RUNNING = ObjectAddress(0x2110, 2)
+EXCITATION_END_REASON = ObjectAddress(0x2110, 3)
+EXCITATION_START_TICK = ObjectAddress(0x2110, 4)
+STREAM_ENABLE = ObjectAddress(0x2120, 1)
+STREAM_DECIMATION = ObjectAddress(0x2120, 2)
+STREAM_INCLUDE_CURRENT = ObjectAddress(0x2120, 3)
+STREAM_FRAMES_SENT = ObjectAddress(0x2120, 4)
+STREAM_BUFFER_FULL_COUNT = ObjectAddress(0x2120, 5)
+DRIVE_STATUS_STATE = ObjectAddress(0x2130, 1)
+DRIVE_STATUS_FAULTS = ObjectAddress(0x2130, 2)
+DRIVE_STATUS_TICK = ObjectAddress(0x2130, 3)
+DRIVE_STATUS_LAST_ERROR = ObjectAddress(0x2130, 4)
+
+
+@dataclass(frozen=True)
+class _Entry:
+    """One standard or session variable, as data."""
+
+    name: str
+    data_type: int
+    access: str
+    default: int | str | None = 0
+    description: str = ""
+    unit: str = ""
+    minimum: int | None = None
+    maximum: int | None = None
+    values: Mapping[int, str] = field(default_factory=dict)
+    pdo: bool = False
+
+
+@dataclass(frozen=True)
+class _Compound:
+    """A RECORD or ARRAY of standard or session variables; sub0 is added when built."""
+
+    name: str
+    entries: tuple[_Entry, ...]
+    array: bool = False
+
+
+def _u8_flag(name: str, access: str, description: str) -> _Entry:
+    return _Entry(
+        name, dt.UNSIGNED8, access, 0, description, minimum=0, maximum=1, values={0: "no", 1: "yes"}
+    )
+
+
+def _standard_objects(table: Iterable[ParameterSpec]) -> dict[int, _Entry | _Compound]:
+    """The standard and session objects; 0x607F's default and range follow ``limits.velocity``."""
+    limit = next((s for s in table if s.name == "limits.velocity"), None)
+    max_velocity = _Entry(
+        "Max profile velocity",
+        dt.UNSIGNED32,
+        "rw",
+        0 if limit is None else velocity_to_bus(float(limit.default)),
+        "largest velocity command, bus velocity units (2 pi / 2^20 / 250 us rad/s)",
+        "inc/250us",
+        pdo=True,
+    )
+    u32 = dt.UNSIGNED32
+    return {
+        0x1000: _Entry("Device type", u32, "ro", DEVICE_TYPE_CIA402_SERVO, "CiA 402 servo drive"),
+        0x1001: _Entry("Error register", dt.UNSIGNED8, "ro", 0, "CiA 301 error register bits"),
+        0x1008: _Entry("Manufacturer device name", dt.VISIBLE_STRING, "const", DEVICE_NAME),
+        0x1009: _Entry("Manufacturer hardware version", dt.VISIBLE_STRING, "const", HARDWARE_VERSION),
+        0x100A: _Entry("Manufacturer software version", dt.VISIBLE_STRING, "const", SOFTWARE_VERSION),
+        0x1010: _Compound(
+            "Store parameters",
+            (_Entry("Save all parameters", u32, "rw", 1, 'write "save" (0x65766173) to store all'),),
+            array=True,
+        ),
+        0x1011: _Compound(
+            "Restore default parameters",
+            (_Entry("Restore all default parameters", u32, "rw", 1, 'write "load" (0x64616F6C)'),),
+            array=True,
+        ),
+        0x1016: _Compound(
+            "Consumer heartbeat time",
+            (
+                _Entry(
+                    "Consumer heartbeat time 1",
+                    u32,
+                    "rw",
+                    0,
+                    "bits 16-23 node id of the producer, bits 0-15 time in ms (0 = off)",
+                ),
+            ),
+            array=True,
+        ),
+        0x1017: _Entry(
+            "Producer heartbeat time", dt.UNSIGNED16, "rw", HEARTBEAT_PRODUCER_MS, "0 = off", "ms"
+        ),
+        0x1018: _Compound(
+            "Identity object",
+            (
+                _Entry("Vendor-ID", u32, "ro", VENDOR_ID),
+                _Entry("Product code", u32, "ro", PRODUCT_CODE),
+                _Entry("Revision number", u32, "ro", REVISION_NUMBER),
+                _Entry("Serial number", u32, "ro", SERIAL_NUMBER),
+            ),
+        ),
+        0x2100: _Compound(
+            "session",
+            (
+                _Entry(
+                    "command",
+                    dt.UNSIGNED8,
+                    "wo",
+                    0,
+                    "commissioning session: 0=none, 1=open, 2=commit, 3=abort",
+                    minimum=0,
+                    maximum=3,
+                    values={0: "none", 1: "open", 2: "commit", 3: "abort"},
+                ),
+                _Entry("state", dt.UNSIGNED8, "ro", 0, "commissioning session state"),
+            ),
+        ),
+        0x2110: _Compound(
+            "excitation_control",
+            (
+                _Entry(
+                    "command",
+                    dt.UNSIGNED8,
+                    "wo",
+                    0,
+                    "0=stop, 1=start",
+                    minimum=0,
+                    maximum=1,
+                    values={0: "stop", 1: "start"},
+                ),
+                _u8_flag("running", "ro", "1 while an excitation runs"),
+                _Entry(
+                    "end_reason",
+                    dt.UNSIGNED8,
+                    "ro",
+                    0,
+                    "why the last excitation ended: 0=none, 1=complete, 2=max duration, 3=limit, 4=stopped",
+                ),
+                _Entry("start_tick", u32, "ro", 0, "velocity tick of the excitation's first sample"),
+            ),
+        ),
+        0x2120: _Compound(
+            "stream",
+            (
+                _u8_flag("enable", "rw", "1 = send the measurement stream"),
+                _Entry(
+                    "decimation",
+                    dt.UNSIGNED8,
+                    "rw",
+                    1,
+                    "velocity ticks per stream sample: 1, 2, 4 or 8",
+                    minimum=min(STREAM_DECIMATIONS),
+                    maximum=max(STREAM_DECIMATIONS),
+                ),
+                _u8_flag("include_current", "rw", "1 = the stream carries the current too"),
+                _Entry("frames_sent", u32, "ro", 0, "stream frames sent"),
+                _Entry("send_buffer_full_count", u32, "ro", 0, "stream frames dropped: send buffer full"),
+            ),
+        ),
+        0x2130: _Compound(
+            "drive_status",
+            (
+                _Entry("state", dt.UNSIGNED8, "ro", 0, "drive state code"),
+                _Entry("faults", u32, "ro", 0, "latched fault bits"),
+                _Entry("tick", u32, "ro", 0, "velocity ticks since start (250 us each)"),
+                _Entry(
+                    "last_error", dt.VISIBLE_STRING, "ro", "none", "why the last refused write was refused"
+                ),
+            ),
+        ),
+        0x603F: _Entry("Error code", dt.UNSIGNED16, "ro", 0, "last error code (CiA 402)", pdo=True),
+        0x6040: _Entry("Controlword", dt.UNSIGNED16, "rw", 0, "CiA 402 controlword", pdo=True),
+        0x6041: _Entry("Statusword", dt.UNSIGNED16, "ro", 0, "CiA 402 statusword", pdo=True),
+        0x6060: _Entry(
+            "Modes of operation",
+            dt.INTEGER8,
+            "rw",
+            MODE_PROFILE_VELOCITY,
+            "3 = profile velocity mode",
+            pdo=True,
+        ),
+        0x6061: _Entry(
+            "Modes of operation display", dt.INTEGER8, "ro", MODE_PROFILE_VELOCITY, "active mode", pdo=True
+        ),
+        0x606C: _Entry(
+            "Velocity actual value",
+            dt.INTEGER32,
+            "ro",
+            0,
+            "bus velocity units (2 pi / 2^20 / 250 us rad/s)",
+            "inc/250us",
+            pdo=True,
+        ),
+        0x6078: _Entry(
+            "Current actual value", dt.INTEGER16, "ro", 0, "per mille of rated current", "0.001", pdo=True
+        ),
+        0x607F: max_velocity,
+        0x60FF: _Entry(
+            "Target velocity",
+            dt.INTEGER32,
+            "rw",
+            0,
+            "velocity command, bus velocity units (2 pi / 2^20 / 250 us rad/s)",
+            "inc/250us",
+            pdo=True,
+        ),
+    }
+
+
+def velocity_to_bus(rad_s: float) -> int:
+    """Velocity in rad/s -> bus velocity units (increments of 2^20/rev per 250 us), rounded.
+
+    Raises
+    ------
+    ValueError
+        If the velocity is not finite or does not fit INTEGER32.
+    """
+    if not math.isfinite(rad_s):
+        raise ValueError(f"velocity {rad_s!r} is not finite")
+    units = round(rad_s / VELOCITY_UNIT_RAD_S)
+    if not _INT32_RANGE[0] <= units <= _INT32_RANGE[1]:
+        raise ValueError(f"velocity {rad_s:g} rad/s does not fit INTEGER32 bus units")
+    return int(units)
+
+
+def velocity_from_bus(units: int) -> float:
+    """Bus velocity units -> rad/s."""
+    return int(units) * VELOCITY_UNIT_RAD_S
+
+
+def consumer_heartbeat_entry(producer_id: int, time_ms: int) -> int:
+    """The 0x1016 sub-entry that watches node `producer_id` with timeout `time_ms` (0 = off)."""
+    if not 0 <= producer_id <= 0xFF or not 0 <= time_ms <= 0xFFFF:
+        raise ValueError("producer id must fit 8 bits and the time 16 bits")
+    return (producer_id << 16) | time_ms
+
+
+def split_consumer_heartbeat_entry(entry: int) -> tuple[int, int]:
+    """(producer node id, time in ms) of a 0x1016 sub-entry."""
+    return (entry >> 16) & 0xFF, entry & 0xFFFF
+
+
+def _split_name(name: str) -> tuple[str, str]:
+    group, _, field_name = name.partition(".")
+    if not field_name:
+        raise ValueError(f"parameter '{name}' has no group part (group.field)")
+    return group, field_name
+
+
+def parameter_addresses(table: Iterable[ParameterSpec]) -> dict[str, ObjectAddress]:
+    """Assign each table row its (index, subindex): the group's RECORD, fields from sub1 in table order.
+
+    Raises
+    ------
+    ValueError
+        For a group without an index in ``GROUP_INDEX``, a duplicate name or more than 254 fields.
+    """
+    addresses: dict[str, ObjectAddress] = {}
+    next_subindex: dict[str, int] = {}
+    for spec in table:
+        group, _ = _split_name(spec.name)
+        if group not in GROUP_INDEX:
+            raise ValueError(
+                f"parameter group '{group}' ({spec.name}) has no object index: add it to GROUP_INDEX"
+            )
+        if spec.name in addresses:
+            raise ValueError(f"parameter '{spec.name}' appears twice in the table")
+        subindex = next_subindex.get(group, 1)
+        if subindex > 0xFE:
+            raise ValueError(f"parameter group '{group}' has more than 254 fields")
+        next_subindex[group] = subindex + 1
+        addresses[spec.name] = ObjectAddress(GROUP_INDEX[group], subindex, spec.name)
+    return addresses
+
+
+def parameter_data_type(spec: ParameterSpec) -> int:
+    """CANopen data type of a table row: REAL32 for float, INTEGER32 for int, UNSIGNED8 for a choice."""
+    if spec.kind is str:
+        return dt.UNSIGNED8
+    if spec.kind is int:
+        return dt.INTEGER32
+    if spec.kind is float:
+        return dt.REAL32
+    raise TypeError(f"parameter '{spec.name}' has unsupported kind {spec.kind!r}")
+
+
+def encode_value(spec: ParameterSpec, value: object) -> int | float:
+    """Table value -> OD raw value (before packing): choice -> its position, float, int.
+
+    A float stays a Python float; canopen packs it into REAL32 on the bus. No range check: the node
+    applies the table's exact rule (``ParameterSpec.coerce``) itself.
+
+    Raises
+    ------
+    ParameterTypeError, ParameterRangeError
+        If the value has the wrong type, is not one of the choices, or does not fit the data type.
+    """
+    if spec.kind is str:
+        if not isinstance(value, str):
+            raise ParameterTypeError(spec.name, f"parameter '{spec.name}' must be {spec.range_text()}")
+        if value not in spec.choices:
+            raise ParameterRangeError(spec.name, f"'{value}' is not {spec.range_text()}", None)
+        return spec.choices.index(value)
+    if isinstance(value, bool) or not isinstance(value, int | float):
+        raise ParameterTypeError(spec.name, f"parameter '{spec.name}' must be a number")
+    if spec.kind is int:
+        if not float(value).is_integer():
+            raise ParameterTypeError(spec.name, f"parameter '{spec.name}' must be an integer")
+        number = int(value)
+        if not _INT32_RANGE[0] <= number <= _INT32_RANGE[1]:
+            raise ParameterRangeError(spec.name, f"{number} does not fit INTEGER32", number > 0)
+        return number
+    number_f = float(value)
+    if not math.isfinite(number_f) or abs(number_f) > _REAL32_MAX:
+        raise ParameterRangeError(spec.name, f"{number_f!r} does not fit REAL32", None)
+    return number_f
+
+
+def _shortest_real32(value: float) -> float:
+    """The shortest decimal that packs to the same REAL32 as `value`, or `value` if not a REAL32."""
+    (single,) = struct.unpack("<f", struct.pack("<f", value))
+    if single != value or not math.isfinite(value):
+        return value  # more precise than REAL32 (not off the bus): keep it exactly
+    for digits in range(1, 10):  # 9 significant digits always identify a REAL32
+        candidate = float(f"{value:.{digits}g}")
+        if struct.pack("<f", candidate) == struct.pack("<f", value):
+            return candidate
+    return value
+
+
+def decode_value(spec: ParameterSpec, raw: object) -> float | int | str:
+    """OD raw value -> table value: choice position -> its name, REAL32 -> float, INTEGER32 -> int.
+
+    A REAL32 off the bus decodes to the shortest decimal with the same REAL32, so a table value with
+    up to 7 significant digits (``0.01``) comes back exactly, not as ``0.009999999776``, and the node's
+    range check sees the value the host meant.
+
+    Raises
+    ------
+    ParameterTypeError, ParameterRangeError
+        If `raw` has the wrong type or is not a choice position.
+    """
+    if isinstance(raw, bool) or not isinstance(raw, int | float):
+        raise ParameterTypeError(spec.name, f"raw value of '{spec.name}' must be a number (got {raw!r})")
+    if spec.kind is str:
+        if not float(raw).is_integer() or not 0 <= raw < len(spec.choices):
+            raise ParameterRangeError(spec.name, f"{raw!r} is not a choice position of '{spec.name}'", None)
+        return spec.choices[int(raw)]
+    if spec.kind is int:
+        if not float(raw).is_integer():
+            raise ParameterTypeError(spec.name, f"raw value of '{spec.name}' must be an integer")
+        return int(raw)
+    return _shortest_real32(float(raw))
+
+
+def _encoded_range(spec: ParameterSpec) -> tuple[int | float, int | float]:
+    """(min, max) of a row in OD raw values; an off value outside the range widens it."""
+    if spec.kind is str:
+        return 0, len(spec.choices) - 1
+    assert spec.minimum is not None and spec.maximum is not None
+    low, high = spec.minimum, spec.maximum
+    if spec.off_value is not None:
+        low, high = min(low, spec.off_value), max(high, spec.off_value)
+    cast = int if spec.kind is int else float
+    return cast(low), cast(high)
+
+
+def _variable(index: int, subindex: int, entry: _Entry) -> ODVariable:
+    var = ODVariable(entry.name, index, subindex)
+    var.data_type = entry.data_type
+    var.access_type = entry.access
+    var.default = entry.default
+    var.value = entry.default
+    var.description = entry.description
+    var.unit = entry.unit
+    var.min, var.max = entry.minimum, entry.maximum
+    var.pdo_mappable = entry.pdo
+    for value, text in entry.values.items():
+        var.add_value_description(value, text)
+    if isinstance(entry.default, int) and entry.default < 0:
+        var.default_raw = str(entry.default)  # export_od writes "0x-5" for a negative default otherwise
+    return var
+
+
+def _sub0(index: int, highest: int) -> ODVariable:
+    return _variable(index, 0, _Entry(_SUB0_NAME, dt.UNSIGNED8, "const", highest))
+
+
+def _parameter_entry(spec: ParameterSpec) -> _Entry:
+    description = spec.description
+    values: dict[int, str] = {}
+    if spec.kind is str:
+        values = dict(enumerate(spec.choices))
+        description = f"{description}: " + ", ".join(f"{i}={c}" for i, c in values.items())
+    if re.search(r"\s;", description):  # canopen's EDS reader cuts " ;..." as an inline comment
+        raise ValueError(f"description of '{spec.name}' contains ' ;' (an EDS comment)")
+    low, high = _encoded_range(spec)
+    return _Entry(
+        _split_name(spec.name)[1],
+        parameter_data_type(spec),
+        "rw" if spec.writable else "ro",
+        encode_value(spec, spec.default),
+        description,
+        spec.unit,
+        low,
+        high,
+        values,
+    )
+
+
+def build_object_dictionary(plant: Plant, node_id: int = 1) -> ObjectDictionary:
+    """The object dictionary of a drive running `plant`'s motor (layout in the module docstring).
+
+    Raises
+    ------
+    ValueError
+        If a parameter group has no index in ``GROUP_INDEX`` or an object index is used twice.
+    """
+    table = parameter_table(plant)
+    od = ObjectDictionary()
+    od.node_id = node_id
+    info = od.device_information
+    info.vendor_name = VENDOR_NAME
+    info.vendor_number = VENDOR_ID
+    info.product_name = PRODUCT_NAME
+    info.product_number = PRODUCT_CODE
+    info.revision_number = REVISION_NUMBER
+    info.order_code = PRODUCT_NAME
+    info.allowed_baudrates = set(BAUD_RATES)
+    info.simple_boot_up_master = False
+    info.simple_boot_up_slave = True
+    info.granularity = 0  # no PDO mapping granularity: PDOs are not configurable
+    info.dynamic_channels_supported = False
+    info.group_messaging = False
+    info.nr_of_RXPDO = N_RX_PDO
+    info.nr_of_TXPDO = N_TX_PDO
+    info.LSS_supported = False
+    od.comments = "Generated by drive_emulator.object_dictionary from the parameter table; do not edit."
+
+    objects: dict[int, ODVariable | ODRecord | ODArray] = {}
+    for index, item in _standard_objects(table).items():
+        if isinstance(item, _Entry):
+            objects[index] = _variable(index, 0, item)
+        else:
+            compound = (ODArray if item.array else ODRecord)(item.name, index)
+            compound.add_member(_sub0(index, len(item.entries)))
+            for subindex, entry in enumerate(item.entries, start=1):
+                compound.add_member(_variable(index, subindex, entry))
+            objects[index] = compound
+
+    addresses = parameter_addresses(table)
+    records: dict[int, ODRecord] = {}
+    for spec in table:
+        address = addresses[spec.name]
+        if address.index in objects:
+            raise ValueError(f"index 0x{address.index:04X} of group '{spec.group}' is already used")
+        record = records.setdefault(address.index, ODRecord(spec.group, address.index))
+        record.add_member(_variable(address.index, address.subindex, _parameter_entry(spec)))
+    for index, record in records.items():
+        record.add_member(_sub0(index, max(record.subindices)))
+        objects[index] = record
+
+    for index in sorted(objects):
+        od.add_object(objects[index])
+    return od
+
+
+def _eds_text(od: ObjectDictionary) -> str:
+    buffer = io.StringIO()
+    canopen.export_od(od, buffer, "eds")
+    return buffer.getvalue()
+
+
+def write_eds(path: str | Path, plant: Plant) -> None:
+    """Write the EDS (CiA 306) of a drive running `plant` to `path`.
+
+    canopen's export writes FileInfo times with the month in place of the minutes (``%I:%m%p``) and
+    keeps the first export's date for the whole process, so FileInfo is rewritten here.
+    """
+    od = build_object_dictionary(plant)
+    eds = configparser.RawConfigParser()
+    eds.optionxform = str  # type: ignore[assignment,method-assign]  # keep key case, as canopen does
+    eds.read_string(_eds_text(od))
+    now = datetime.now()
+    file_info = {
+        "FileName": Path(path).name,
+        "FileVersion": "1",
+        "FileRevision": "0",
+        "EdsVersion": "4.0",
+        "Description": f"{PRODUCT_NAME}: virtual CiA 402 servo drive of servo-commissioning",
+        "CreationDate": now.strftime("%m-%d-%Y"),
+        "CreationTime": now.strftime("%I:%M%p"),
+        "CreatedBy": "drive_emulator.object_dictionary",
+        "ModificationDate": now.strftime("%m-%d-%Y"),
+        "ModificationTime": now.strftime("%I:%M%p"),
+        "ModifiedBy": "drive_emulator.object_dictionary",
+    }
+    eds.remove_section("FileInfo")
+    # canopen writes the BaudRate_* keys in set order; sort them so regenerating gives the same file
+    device_info = dict(eds.items("DeviceInfo"))
+    rates = sorted((k for k in device_info if k.startswith("BaudRate_")), key=lambda k: int(k[9:]))
+    eds["DeviceInfo"] = {k: v for k, v in device_info.items() if k not in rates} | {
+        k: device_info[k] for k in rates
+    }
+    sections = {"FileInfo": file_info} | {name: dict(eds.items(name)) for name in eds.sections()}
+    out = configparser.RawConfigParser()
+    out.optionxform = str  # type: ignore[assignment,method-assign]
+    out.read_dict(sections)
+    with open(path, "w", encoding="ascii", newline="\n") as file:
+        out.write(file, space_around_delimiters=False)
+
+
+def main(argv: list[str] | None = None) -> int:
+    """Command line: ``python -m drive_emulator.object_dictionary --out dbc/servostar-emu.eds``."""
+    parser = argparse.ArgumentParser(description="Write the drive's EDS file (CiA 306).")
+    parser.add_argument("--out", default="dbc/servostar-emu.eds", help="EDS file to write")
+    parser.add_argument("--plant", default="plants/montech-belt.toml", help="plant TOML file")
+    args = parser.parse_args(argv)
+    out = Path(args.out)
+    out.parent.mkdir(parents=True, exist_ok=True)
+    write_eds(out, load_plant(args.plant))
+    print(f"wrote {out}")
+    return 0
+
+
+if __name__ == "__main__":
+    raise SystemExit(main())
