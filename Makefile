@@ -13,7 +13,7 @@ $(STAMP): pyproject.toml
 	touch $(STAMP)
 
 demo: $(STAMP)
-	$(PY) -m drive_emulator demo --plant plants/montech-belt.toml
+	$(VENV)/bin/servo-tune demo --plant plants/montech-belt.toml --report out/demo
 
 test: $(STAMP)
 	$(PY) -m pytest -q

@@ -81,11 +81,82 @@ def realtime_pacing(duration_s: float) -> dict:
     }
 
 
+def can_stream(duration_s: float) -> dict:
+    """The drive in real time on the virtual bus with the full 4 kHz stream: frames sent vs expected,
+    loss seen by a receiver, overruns, the emulator's CPU share, the computed bus load at 1 Mbit/s."""
+    import threading
+    import uuid
+
+    import can
+    import canopen
+
+    from drive_emulator.emulator import DriveEmulator
+    from drive_emulator.stream import decode_frames, frame_bits_worst_case, frames_from_messages
+
+    channel = f"bench-{uuid.uuid4().hex}"
+    drive_bus = can.Bus(interface="virtual", channel=channel, receive_own_messages=False)
+    receiver_bus = can.Bus(interface="virtual", channel=channel)
+    received: list[can.Message] = []
+    stop = threading.Event()
+    receiver_cpu = [0.0]
+
+    def receive() -> None:
+        start = time.thread_time()
+        while not stop.is_set():
+            message = receiver_bus.recv(0.05)
+            if message is not None and message.arbitration_id == 0x281:
+                received.append(message)
+        receiver_cpu[0] = time.thread_time() - start
+
+    drive = DriveEmulator.from_plant_file(ROOT / "plants" / "montech-belt.toml", 1)
+    drive.param_file = None  # the benchmark stores nothing
+    network = canopen.Network()
+    network.connect(interface="virtual", channel=channel)
+    try:
+        drive.start(drive_bus, pacing="realtime")
+        node = network.add_node(1, str(ROOT / "dbc" / "servostar-emu.eds"))
+        thread = threading.Thread(target=receive, daemon=True)
+        thread.start()
+        node.nmt.state = "OPERATIONAL"
+        node.sdo["stream"]["enable"].raw = 1
+        wall0, cpu0 = time.perf_counter(), time.process_time()
+        time.sleep(duration_s)
+        node.sdo["stream"]["enable"].raw = 0
+        wall, cpu = time.perf_counter() - wall0, time.process_time() - cpu0
+        time.sleep(0.2)
+        stats = drive.pacing_stats
+        sent = drive.node.frames_sent
+        full = drive.node.send_buffer_full
+    finally:
+        stop.set()
+        drive.stop()
+        network.disconnect()
+        receiver_bus.shutdown()
+        drive_bus.shutdown()
+    decoded = decode_frames(frames_from_messages(received, 1), 1e-4)
+    # every tick between the first and the last frame received must have arrived
+    expected = int(decoded.tick[-1] - decoded.tick[0] + 1) if decoded.tick.size else 0
+    bits_per_s = len(received) / wall * frame_bits_worst_case(8)
+    return {
+        "duration_s": wall,
+        "stream_frames_expected": expected,
+        "stream_frames_received": len(received),
+        "frames_sent_all_kinds": sent,
+        "send_buffer_full": full,
+        "lost_by_counter": decoded.lost,
+        "overruns": stats.overruns if stats else None,
+        "chunks": stats.chunks if stats else None,
+        "emulator_cpu_share": (cpu - receiver_cpu[0]) / wall,
+        "bus_load_1mbit_worst_case": bits_per_s / 1e6,
+    }
+
+
 def main() -> int:
     parser = argparse.ArgumentParser(description=__doc__.splitlines()[0])
     parser.add_argument("--runs", type=int, default=5, help="free-running runs per case")
     parser.add_argument("--drive-s", type=float, default=10.0, help="drive time per free-running run, s")
     parser.add_argument("--realtime-s", type=float, default=60.0, help="real-time pacing duration, s")
+    parser.add_argument("--can-s", type=float, default=60.0, help="real-time run with the CAN stream, s")
     parser.add_argument("--out", default=str(ROOT / "bench" / "results.json"))
     args = parser.parse_args()
 
@@ -95,6 +166,8 @@ def main() -> int:
         bare += real_time_factor(False, args.drive_s, 1)
     print(f"real-time pacing for {args.realtime_s:g} s ...", flush=True)
     paced = realtime_pacing(args.realtime_s)
+    print(f"real time with the full CAN stream for {args.can_s:g} s ...", flush=True)
+    stream = can_stream(args.can_s)
     results = {
         "machine": {
             "python": platform.python_version(),
@@ -110,6 +183,7 @@ def main() -> int:
             "ratio_loaded_to_bare": statistics.median(loaded) / statistics.median(bare),
         },
         "realtime": paced,
+        "can_stream": stream,
     }
     fr = results["free_running"]
     rows = [
@@ -132,6 +206,23 @@ def main() -> int:
             "real-time: start lateness p50 / p99",
             f"{paced['lateness_p50_ms']:.3f} / {paced['lateness_p99_ms']:.3f} ms",
             f"max {paced['lateness_max_ms']:.2f} ms over {paced['drive_s']:g} s",
+        ),
+    ]
+    rows += [
+        (
+            "CAN stream: frames received / expected",
+            f"{stream['stream_frames_received']} / {stream['stream_frames_expected']}",
+            f"lost by counter {stream['lost_by_counter']}, send buffer full {stream['send_buffer_full']}",
+        ),
+        (
+            "CAN stream: overruns, emulator CPU share",
+            f"{stream['overruns']}, {stream['emulator_cpu_share'] * 100:.0f} %",
+            f"of {stream['chunks']} chunks; CPU = process minus the receiver thread",
+        ),
+        (
+            "CAN stream: bus load at 1 Mbit/s",
+            f"{stream['bus_load_1mbit_worst_case'] * 100:.1f} %",
+            "worst-case bit stuffing, stream frames only",
         ),
     ]
     width = max(len(r[0]) for r in rows)

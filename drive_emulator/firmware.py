@@ -158,6 +158,11 @@ class Firmware:
         self._cfg[k.CFG_FRICTION_ITERATIONS] = 1 if self._friction_mass.size <= 1 else FRICTION_ITERATIONS
         self._apply_parameters()
 
+    @property
+    def lock(self) -> threading.RLock:
+        """Held while the loop runs: whoever holds it sees the drive between two velocity ticks."""
+        return self._lock
+
     # ------------------------------------------------------------------ configuration
     def get(self, name: str) -> Value:
         """The value of parameter `name`."""

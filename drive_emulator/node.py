@@ -38,6 +38,7 @@ import canopen
 from canopen.sdo import SdoAbortedError, SdoServer
 from canopen.sdo.constants import (
     ABORT_GENERAL_ERROR,
+    ABORT_INVALID_COMMAND_SPECIFIER,
     ABORT_INVALID_VALUE,
     ABORT_STORE_APPLICATION,
     ABORT_VALUE_TOO_HIGH,
@@ -70,7 +71,9 @@ ABORT_WRONG_STATE = 0x0800_0022  # data cannot be transferred because of the pre
 SIGNATURE_SAVE = 0x65766173  # "save" little-endian
 SIGNATURE_LOAD = 0x64616F6C  # "load"
 PROFILE_VELOCITY_MODE = 3
-TPDO1_PERIOD_TICKS = 40  # statusword + velocity actual every 10 ms of drive time
+TPDO1_PERIOD_TICKS = 40  # statusword + velocity actual every 10 ms of drive time ...
+TPDO1_INHIBIT_S = 0.010  # ... and at most every 10 ms of wall time (CiA 301 inhibit time)
+TX_QUEUE_S = 0.005  # bus time the transmit queue holds before the sender waits
 MAX_STREAM_BUS_SHARE = 0.60
 STREAM_DECIMATIONS = (1, 2, 4, 8)
 
@@ -97,6 +100,21 @@ class RobustSdoServer(SdoServer):
             super().on_request(can_id, data, timestamp)
         except Exception:  # noqa: BLE001 - a malformed request must never stop the node
             logger.debug("SDO request dropped", exc_info=True)
+
+    def segmented_upload(self, command: int) -> None:
+        if self._buffer is None:  # a segment request without an initiate
+            raise SdoAbortedError(ABORT_INVALID_COMMAND_SPECIFIER)
+        super().segmented_upload(command)
+
+    def segmented_download(self, command: int, request: bytes) -> None:
+        if self._buffer is None:
+            raise SdoAbortedError(ABORT_INVALID_COMMAND_SPECIFIER)
+        super().segmented_download(command, request)
+
+    def block_download(self, data: bytes) -> None:
+        # not supported (CiA 301 allows that): answer with an abort, without canopen's error log
+        _, self._index, self._subindex = struct.unpack_from("<BHB", data)
+        raise SdoAbortedError(ABORT_INVALID_COMMAND_SPECIFIER)
 
     def abort(self, abort_code: int = ABORT_GENERAL_ERROR) -> None:
         if self._index is None:
@@ -175,14 +193,19 @@ class DriveNode:
         self._stream_enabled = False
         self._stream_decimation = 1
         self._stream_current = False
+        self._stream_start_tick = 0
         self._cursor = firmware.recorder.written
         self.frames_sent = 0
         self.send_buffer_full = 0
         self.recorder_overflow = 0
         self._bits_sent = 0
         self._next_tpdo1_tick = 0
+        self._tpdo1_inhibit_until = 0.0
+        self._bus_free_at = 0.0
         firmware.add_listener(self._on_firmware_event)
         network.add_node(self.local)
+        # NMT goes through _on_nmt, which checks the frame before canopen's NMT slave sees it
+        network.unsubscribe(0, self.local.nmt.on_command)
         network.subscribe(0x200 + node_id, self._on_rpdo1)
         network.subscribe(0, self._on_nmt)
 
@@ -205,6 +228,7 @@ class DriveNode:
         self.network.unsubscribe(0, self._on_nmt)
         if self._consumer_id:
             self.network.unsubscribe(0x700 + self._consumer_id, self._on_host_heartbeat)
+        self.network.subscribe(0, self.local.nmt.on_command)  # as remove_network() expects to find it
         self.local.remove_network()
         self.network.nodes.pop(self.node_id, None)
 
@@ -252,6 +276,7 @@ class DriveNode:
         w[(0x2120, 3)] = lambda raw: self._configure_stream(include_current=bool(raw))
         r[(0x2120, 4)] = lambda: self.frames_sent & 0xFFFFFFFF
         r[(0x2120, 5)] = lambda: self.send_buffer_full & 0xFFFFFFFF
+        r[(0x2120, 6)] = lambda: self._stream_start_tick & 0xFFFFFFFF
         r[(0x2130, 1)] = lambda: {"disabled": 0, "enabled": 1, "fault": 2}[fw.status().state]
         r[(0x2130, 2)] = lambda: fw.status().fault_bits
         r[(0x2130, 3)] = lambda: fw.status().tick & 0xFFFFFFFF
@@ -484,7 +509,9 @@ class DriveNode:
                 None,
             )
         if enabled and not self._stream_enabled:
-            self._cursor = self.firmware.recorder.written  # stream from now on
+            with self._lock, self.firmware.lock:  # stream from the next tick on, and say which tick that is
+                self._cursor = self.firmware.recorder.written
+                self._stream_start_tick = self.firmware.status().tick
         self._stream_decimation = new_decimation
         self._stream_current = new_current
         if enabled is not None:
@@ -502,12 +529,18 @@ class DriveNode:
                 self._last_error = str(error)
 
     def _on_nmt(self, can_id: int, data: bytes, timestamp: float) -> None:
-        if len(data) < 2 or data[1] not in (0, self.node_id):
+        if len(data) != 2 or data[1] not in (0, self.node_id):
             return
-        if data[0] == 0x81:  # reset node: reload the stored parameters, boot again
+        self.local.nmt.on_command(can_id, data, timestamp)
+        if data[0] == 0x81:  # reset node: power-on values (defaults, then the stored set), boot again
             with self._lock:
                 self.firmware.disable()
                 self.cia.state = cia402.SWITCH_ON_DISABLED
+                self.firmware.stop_excitation()
+                defaults = {spec.name: spec.default for spec in self.firmware.params.specs if spec.writable}
+                self.firmware.set_parameters(defaults)
+                self.local.data_store.clear()  # 0x1017 and other stored communication values
+                self._session_snapshot = None
             try:
                 self._load_param_file()
             except ValueError as error:
@@ -523,25 +556,42 @@ class DriveNode:
                 self.cia.state = cia402.SWITCH_ON_DISABLED
 
     def _send(self, messages: list[can.Message]) -> None:
+        """Send, no faster than the bus's bit rate allows: like a CAN controller whose transmit queue
+        is full, the sender waits. In real time the stream never waits (it needs 54 % of 1 Mbit/s);
+        a free-running drive slows down to what the bus carries instead of flooding it."""
         bus = self.network.bus
         with self.network.send_lock:
             for message in messages:
+                bits = frame_bits_worst_case(len(message.data))
+                now = time.monotonic()
+                self._bus_free_at = max(self._bus_free_at, now) + bits / self.bitrate
+                backlog = self._bus_free_at - now
+                if backlog > TX_QUEUE_S:
+                    time.sleep(backlog - TX_QUEUE_S)
                 try:
                     bus.send(message, timeout=0.001)
                 except can.CanError:  # e.g. SocketCAN ENOBUFS: count it, keep the firmware running
                     self.send_buffer_full += 1
                     continue
                 self.frames_sent += 1
-                self._bits_sent += frame_bits_worst_case(len(message.data))
+                self._bits_sent += bits
 
     def service(self) -> None:
         """Between chunks: host watchdog, the stream and TPDO1 (OPERATIONAL only)."""
         self._check_host_heartbeat(time.monotonic())
+        # under the node's lock: the host's SDO write that disables the stream is answered only after
+        # the frames already collected went out, so no stream frame follows that answer
+        with self._lock:
+            messages = self._collect_messages()
+            if messages:
+                self._send(messages)
+
+    def _collect_messages(self) -> list[can.Message]:
         signals, self._cursor, lost = self.firmware.recorder.read_since(self._cursor)
         self.recorder_overflow += lost
-        if self.local.nmt.state != "OPERATIONAL" or len(signals) == 0:
-            return
         messages: list[can.Message] = []
+        if self.local.nmt.state != "OPERATIONAL" or len(signals) == 0:
+            return messages
         if self._stream_enabled:
             keep = signals.tick % self._stream_decimation == 0
             ticks = signals.tick[keep]
@@ -566,12 +616,13 @@ class DriveNode:
                         )
                     )
         last_tick = int(signals.tick[-1])
-        if last_tick >= self._next_tpdo1_tick:
+        now = time.monotonic()
+        if last_tick >= self._next_tpdo1_tick and now >= self._tpdo1_inhibit_until:
             self._next_tpdo1_tick = last_tick + TPDO1_PERIOD_TICKS
+            self._tpdo1_inhibit_until = now + TPDO1_INHIBIT_S
             data = struct.pack("<Hi", self.statusword(), velocity_to_bus(float(signals.v[-1])))
             messages.append(can.Message(arbitration_id=0x180 + self.node_id, data=data, is_extended_id=False))
-        if messages:
-            self._send(messages)
+        return messages
 
     @property
     def bits_sent(self) -> int:

@@ -48,7 +48,8 @@ Manufacturer session and stream objects (defined by the CAN node)::
     0x2110 excitation_control  1 command UNSIGNED8 wo (0 stop, 1 start), 2 running ro, 3 end reason ro,
                                4 start tick UNSIGNED32 ro (the tick of the excitation's first sample)
     0x2120 stream              1 enable rw, 2 decimation rw (1, 2, 4, 8), 3 include current rw,
-                               4 frames sent UNSIGNED32 ro, 5 send buffer full count UNSIGNED32 ro
+                               4 frames sent UNSIGNED32 ro, 5 send buffer full count UNSIGNED32 ro,
+                               6 start tick UNSIGNED32 ro (the tick of the first sample since enabled)
     0x2130 drive_status        1 state UNSIGNED8 ro, 2 faults UNSIGNED32 ro, 3 tick UNSIGNED32 ro,
                                4 last error VISIBLE_STRING ro (why the last refused write was refused)
 """
@@ -171,6 +172,7 @@ STREAM_DECIMATION = ObjectAddress(0x2120, 2)
 STREAM_INCLUDE_CURRENT = ObjectAddress(0x2120, 3)
 STREAM_FRAMES_SENT = ObjectAddress(0x2120, 4)
 STREAM_BUFFER_FULL_COUNT = ObjectAddress(0x2120, 5)
+STREAM_START_TICK = ObjectAddress(0x2120, 6)
 DRIVE_STATUS_STATE = ObjectAddress(0x2130, 1)
 DRIVE_STATUS_FAULTS = ObjectAddress(0x2130, 2)
 DRIVE_STATUS_TICK = ObjectAddress(0x2130, 3)
@@ -318,6 +320,13 @@ def _standard_objects(table: Iterable[ParameterSpec]) -> dict[int, _Entry | _Com
                 _u8_flag("include_current", "rw", "1 = the stream carries the current too"),
                 _Entry("frames_sent", u32, "ro", 0, "stream frames sent"),
                 _Entry("send_buffer_full_count", u32, "ro", 0, "stream frames dropped: send buffer full"),
+                _Entry(
+                    "start_tick",
+                    u32,
+                    "ro",
+                    0,
+                    "velocity tick of the first sample since the stream was enabled",
+                ),
             ),
         ),
         0x2130: _Compound(

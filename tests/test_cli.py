@@ -108,3 +108,54 @@ def test_python_dash_m_entry_point(tmp_path):
     assert proc.returncode == 0, proc.stderr
     assert "state enabled" in proc.stdout
     assert np.load(out)["v"][-1] > 1.0  # it accelerated towards the command
+
+
+def test_run_reports_an_interface_that_cannot_be_opened(capsys):
+    code = main(["run", "--interface", "no-such-interface", "--channel", "x", "--plant", PLANT])
+    assert code == 2
+    err = capsys.readouterr().err
+    assert "cannot open CAN interface 'no-such-interface' channel 'x'" in err
+
+
+def test_run_rejects_a_bad_axis_spec(capsys):
+    assert main(["run", "--interface", "virtual", "--channel", "x", "--axis", "one:plant.toml"]) == 2
+    assert "--axis expects ID:PLANT" in capsys.readouterr().err
+
+
+def test_run_stops_cleanly_on_ctrl_c(tmp_path):
+    """The command prints its status line, and SIGINT disables the drive and exits 0."""
+    import signal
+    import time
+
+    proc = subprocess.Popen(
+        [
+            sys.executable,
+            "-m",
+            "drive_emulator",
+            "run",
+            "--interface",
+            "virtual",
+            "--channel",
+            "cli-test",
+            "--axis",
+            f"1:{PLANT}",
+            "--axis",
+            f"2:{ROOT / 'plants' / 'rigid-motor.toml'}",
+            "--param-file",
+            str(tmp_path / "p.json"),
+        ],
+        stdout=subprocess.PIPE,
+        stderr=subprocess.PIPE,
+        text=True,
+    )
+    try:
+        time.sleep(4.0)
+        assert proc.poll() is None, proc.stderr.read()
+        proc.send_signal(signal.SIGINT)
+        _, err = proc.communicate(timeout=30)
+    finally:
+        proc.kill()
+    assert proc.returncode == 0, err
+    assert "node(s) 1, 2 on virtual:cli-test" in err
+    assert "#1 switch on disabled" in err and "#2 switch on disabled" in err and "bus" in err
+    assert "stopping (drives disabled)" in err

@@ -261,7 +261,7 @@ def test_standard_compounds(od):
     assert isinstance(identity, ODRecord) and identity[0].default == 4
     assert [identity[i].access_type for i in range(1, 5)] == ["ro"] * 4
     assert all(identity[i].data_type == dt.UNSIGNED32 for i in range(1, 5))
-    session = {0x2100: 2, 0x2110: 4, 0x2120: 5, 0x2130: 4}
+    session = {0x2100: 2, 0x2110: 4, 0x2120: 6, 0x2130: 4}
     for index, highest in session.items():
         assert od[index][0].default == highest == len(od[index]) - 1, hex(index)
     assert od[0x2100][1].writable and not od[0x2100][2].writable

@@ -1,0 +1,271 @@
+"""``servo-tune``: the commissioning tool's command line.
+
+Sub-commands: ``tune`` (the whole auto-tuning session), ``measure`` (open and closed loop only),
+``params get|set|dump|load|save|restore``, ``demo`` (the embedded default: emulator and tuner in one
+process on the virtual bus).
+"""
+
+from __future__ import annotations
+
+import argparse
+import contextlib
+import json
+import sys
+import tempfile
+import uuid
+from collections.abc import Iterator, Sequence
+from pathlib import Path
+
+import can
+import canopen
+from rich.console import Console
+from rich.progress import BarColumn, Progress, TextColumn, TimeElapsedColumn
+
+from .client import HOST_NODE_ID, DriveClient, DriveError
+from .session import TuneOptions, TuningError, TuningSession
+
+ROOT = Path(__file__).resolve().parent.parent
+DEFAULT_PLANT = ROOT / "plants" / "montech-belt.toml"
+PHASES = ("connect", "measure", "fit", "PI design", "write", "verify")
+
+console = Console(stderr=True)
+
+
+@contextlib.contextmanager
+def open_network(interface: str, channel: str, bitrate: float | None = None) -> Iterator[canopen.Network]:
+    """A connected canopen network that also receives its own frames (for the session log)."""
+    network = canopen.Network()
+    kwargs: dict = {"interface": interface, "channel": channel, "receive_own_messages": True}
+    if bitrate and interface not in ("virtual", "remote"):
+        kwargs["bitrate"] = int(bitrate)
+    try:
+        network.connect(**kwargs)
+    except (can.CanError, OSError, ValueError, ImportError) as error:
+        raise DriveError(f"cannot open CAN interface {interface!r} channel {channel!r}: {error}") from None
+    try:
+        yield network
+    finally:
+        network.disconnect()
+
+
+@contextlib.contextmanager
+def session_log(network: canopen.Network, report_dir: Path | None) -> Iterator[None]:
+    """The session's CAN traffic as a candump -L log (python-can's writer for .log files)."""
+    if report_dir is None:
+        yield
+        return
+    report_dir.mkdir(parents=True, exist_ok=True)
+    logger = can.Logger(str(report_dir / "session.log"))
+    network.notifier.add_listener(logger)
+    try:
+        yield
+    finally:
+        network.notifier.remove_listener(logger)
+        logger.stop()
+
+
+class _PhaseProgress:
+    """One rich progress bar per phase."""
+
+    def __init__(self, progress: Progress) -> None:
+        self.progress = progress
+        self.tasks: dict[str, int] = {}
+
+    def __call__(self, phase: str, share: float) -> None:
+        if phase not in self.tasks:
+            self.tasks[phase] = self.progress.add_task(phase, total=1.0)
+        self.progress.update(self.tasks[phase], completed=share)
+
+
+def _options(args: argparse.Namespace, plant_name: str | None = None) -> TuneOptions:
+    return TuneOptions(
+        peaking_db=args.peaking_db,
+        dry_run=getattr(args, "dry_run", False),
+        save=getattr(args, "save", False),
+        velocity_offset=args.velocity_offset,
+        plant_name=plant_name,
+    )
+
+
+def run_session(
+    network: canopen.Network, node_id: int, options: TuneOptions, report_dir: Path | None
+) -> dict:
+    client = DriveClient(network, node_id, host_node_id=HOST_NODE_ID)
+    try:
+        with (
+            session_log(network, report_dir),
+            Progress(
+                TextColumn("{task.description:<10}"), BarColumn(), TimeElapsedColumn(), console=console
+            ) as progress,
+        ):
+            session = TuningSession(network, client, options, _PhaseProgress(progress), report_dir)
+            return session.run()
+    finally:
+        client.close()
+
+
+def _print_result(report: dict, as_json: bool) -> None:
+    from .report import console_table, to_json_safe
+
+    if as_json:
+        print(json.dumps(to_json_safe(report), indent=2))
+        return
+    console.print(console_table(report))
+    for message in report.get("messages", []):
+        console.print(f"  {message}")
+    timing = report["timing"]
+    console.print(
+        f"outcome: [bold]{report['outcome']}[/bold]; drive time {timing['drive_time_s']:.1f} s, "
+        f"wall {timing['wall_s']:.1f} s"
+    )
+
+
+def cmd_tune(args: argparse.Namespace) -> int:
+    report_dir = Path(args.report) if args.report else None
+    with open_network(args.interface, args.channel, args.bitrate) as network:
+        report = run_session(network, args.node_id, _options(args), report_dir)
+    _print_result(report, args.json)
+    return 0
+
+
+def cmd_params(args: argparse.Namespace) -> int:
+    with open_network(args.interface, args.channel, args.bitrate) as network:
+        client = DriveClient(network, args.node_id)
+        try:
+            client.wait_for_node(2.0)
+            if args.action == "get":
+                for name in args.names or client.writable_names():
+                    print(f"{name} = {client.get(name)}")
+            elif args.action == "set":
+                for item in args.names:
+                    name, sep, text = item.partition("=")
+                    if not sep:
+                        raise DriveError(f"params set expects NAME=VALUE (got {item!r})")
+                    client.set(name, _parse_value(text))
+            elif args.action == "dump":
+                content = {
+                    "schema": "servo-tune.params/1",
+                    "node_id": args.node_id,
+                    "parameters": client.read_all(),
+                }
+                Path(args.file).write_text(json.dumps(content, indent=2) + "\n")
+                print(f"wrote {len(content['parameters'])} parameters to {args.file}")
+            elif args.action == "load":
+                content = json.loads(Path(args.file).read_text())
+                client.set_many(content["parameters"])
+                print(f"loaded {len(content['parameters'])} parameters from {args.file}")
+            elif args.action == "save":
+                client.save()
+                print("parameters stored in the drive (0x1010)")
+            elif args.action == "restore":
+                client.restore_defaults()
+                print("factory defaults restored (0x1011)")
+        finally:
+            client.close()
+    return 0
+
+
+def _parse_value(text: str) -> float | int | str:
+    for kind in (int, float):
+        try:
+            return kind(text)
+        except ValueError:
+            pass
+    return text
+
+
+def cmd_demo(args: argparse.Namespace) -> int:
+    """Emulator and tuner in one process on python-can's virtual bus."""
+    from drive_emulator.emulator import DriveEmulator
+    from drive_emulator.plant import load_plant
+
+    plant_path = Path(args.plant)
+    plant = load_plant(plant_path)
+    channel = f"servo-tune-demo-{uuid.uuid4().hex[:8]}"
+    report_dir = Path(args.report) if args.report else None
+    drive_bus = can.Bus(interface="virtual", channel=channel, receive_own_messages=False)
+    with tempfile.TemporaryDirectory() as scratch:
+        drive = DriveEmulator.from_plant_file(plant_path, node_id=1, param_file=Path(scratch) / "params.json")
+        try:
+            drive.start(drive_bus, pacing="realtime" if args.realtime else "free")
+            console.print(
+                f"demo: emulated drive on plant [bold]{plant.name}[/bold] as node 1 on virtual bus {channel} "
+                f"({'real time' if args.realtime else 'free-running'})"
+            )
+            with open_network("virtual", channel) as network:
+                report = run_session(network, 1, _options(args, plant.name), report_dir)
+        finally:
+            drive.stop()
+            drive_bus.shutdown()
+    _print_result(report, args.json)
+    if report_dir is not None:
+        console.print(f"report: {report_dir / 'report.html'}")
+    return 0
+
+
+def _bus_arguments(parser: argparse.ArgumentParser) -> None:
+    parser.add_argument("--interface", default="socketcan", help="python-can interface (default socketcan)")
+    parser.add_argument("--channel", default="vcan0", help="python-can channel (default vcan0)")
+    parser.add_argument("--bitrate", type=float, default=1e6, help="bit rate, bit/s")
+    parser.add_argument("--node-id", type=int, default=1, help="the drive's node id")
+
+
+def _tune_arguments(parser: argparse.ArgumentParser) -> None:
+    parser.add_argument("--peaking-db", type=float, default=1.0, help="target max |T|, dB (default 1.0)")
+    parser.add_argument("--velocity-offset", type=float, default=0.0, help="velocity while measuring, rad/s")
+    parser.add_argument(
+        "--report", help="report folder (report.json, report.html, plots, samples, session.log)"
+    )
+    parser.add_argument("--json", action="store_true", help="print report.json to stdout")
+
+
+def build_parser() -> argparse.ArgumentParser:
+    parser = argparse.ArgumentParser(prog="servo-tune", description="Bode-plot auto-tuning over CAN.")
+    sub = parser.add_subparsers(dest="command", required=True)
+    tune = sub.add_parser("tune", help="tune a drive's velocity loop")
+    _bus_arguments(tune)
+    _tune_arguments(tune)
+    tune.add_argument("--save", action="store_true", help="store the result in the drive (0x1010)")
+    tune.add_argument("--dry-run", action="store_true", help="measure and compute, write nothing")
+    tune.set_defaults(func=cmd_tune)
+
+    measure = sub.add_parser("measure", help="measure the open and closed loop only (no tuning written)")
+    _bus_arguments(measure)
+    _tune_arguments(measure)
+    measure.set_defaults(func=cmd_tune, dry_run=True, save=False)
+
+    params = sub.add_parser("params", help="read, write, dump, load, save or restore parameters")
+    params.add_argument("action", choices=["get", "set", "dump", "load", "save", "restore"])
+    params.add_argument("names", nargs="*", help="get: NAME ...; set: NAME=VALUE ...")
+    params.add_argument("--file", help="dump / load: the parameter file (JSON)")
+    _bus_arguments(params)
+    params.set_defaults(func=cmd_params)
+
+    demo = sub.add_parser("demo", help="emulator and tuner in one process on the virtual bus")
+    demo.add_argument("--plant", default=str(DEFAULT_PLANT), help="plant file (default montech-belt)")
+    demo.add_argument("--realtime", action="store_true", help="run the emulator in real time")
+    _tune_arguments(demo)
+    demo.set_defaults(func=cmd_demo, dry_run=False, save=False)
+    return parser
+
+
+def main(argv: Sequence[str] | None = None) -> int:
+    args = build_parser().parse_args(argv)
+    if getattr(args, "action", None) in ("dump", "load") and not args.file:
+        console.print(f"servo-tune: error: params {args.action} needs --file")
+        return 2
+    try:
+        return args.func(args)
+    except TuningError as error:
+        console.print(f"servo-tune: tuning failed: {error}")
+        return 3
+    except (DriveError, canopen.SdoCommunicationError, canopen.SdoAbortedError, OSError, ValueError) as error:
+        console.print(f"servo-tune: error: {error}")
+        return 2
+    except KeyboardInterrupt:
+        console.print("servo-tune: interrupted")
+        return 130
+
+
+if __name__ == "__main__":
+    sys.exit(main())

@@ -1,0 +1,303 @@
+"""The host's view of a drive: typed access to its object dictionary over CAN (canopen's SDO client).
+
+Everything goes through the EDS (``dbc/servostar-emu.eds``) and the bus: parameter names are the EDS's
+record and sub-object names (``velocity_loop.Kp`` is record ``velocity_loop``, sub ``Kp``), choices are
+decoded with the EDS's value descriptions. The same class works against a real drive that speaks this
+object dictionary. It reads what a tool may know of a drive (motor data, timing, limits) and nothing
+of the load.
+"""
+
+from __future__ import annotations
+
+import re
+import threading
+import time
+from collections.abc import Mapping
+from dataclasses import dataclass
+from pathlib import Path
+
+import canopen
+from canopen.objectdictionary import ODRecord
+
+from .fit import MotorData
+
+DEFAULT_EDS = Path(__file__).resolve().parent.parent / "dbc" / "servostar-emu.eds"
+CIA402_SERVO_DEVICE_TYPE = 0x00020192
+PARAMETER_INDICES = range(0x2000, 0x2100)  # the parameter table's records
+HOST_NODE_ID = 0x7F
+SIGNATURE_SAVE = 0x65766173
+SIGNATURE_LOAD = 0x64616F6C
+VELOCITY_UNIT_RAD_S = 2 * 3.141592653589793 / 2**20 / 250e-6  # S300: increments per 250 us at 2^20 counts
+EXCITATION_END_REASONS = ("none", "complete", "max_duration", "limit", "stopped")
+DRIVE_STATES = ("disabled", "enabled", "fault")
+FAULT_BITS = {1: "overspeed", 2: "current_clamp_time", 4: "bad_plant_state", 8: "host_heartbeat_lost"}
+
+
+class DriveError(RuntimeError):
+    """The drive refused something or is in a state the host cannot work with."""
+
+
+@dataclass(frozen=True)
+class DriveState:
+    state: str
+    faults: tuple[str, ...]
+    tick: int
+    last_error: str
+
+
+class DriveClient:
+    """Node `node_id` on `network`, seen through the EDS.
+
+    Parameters
+    ----------
+    network : canopen.Network
+        Connected network.
+    node_id : int
+    eds : path of the EDS
+    host_node_id : int
+        The host's own node id: its heartbeat is what the drive's watchdog (0x1016) watches.
+    """
+
+    def __init__(
+        self,
+        network: canopen.Network,
+        node_id: int,
+        eds: str | Path = DEFAULT_EDS,
+        host_node_id: int = HOST_NODE_ID,
+    ) -> None:
+        self.network = network
+        self.node_id = node_id
+        self.host_node_id = host_node_id
+        self.node = canopen.BaseNode402(node_id, str(eds))
+        network.add_node(self.node)
+        self._heartbeat_task = None
+        self._seen = threading.Event()
+        network.subscribe(0x700 + node_id, self._on_heartbeat)
+
+    # ------------------------------------------------------------------ presence
+    def _on_heartbeat(self, can_id: int, data: bytes, timestamp: float) -> None:
+        self._seen.set()
+
+    def wait_for_node(self, timeout_s: float = 2.0) -> None:
+        """Wait for the node's boot-up or heartbeat; fall back to reading its device type."""
+        if self._seen.wait(timeout_s):
+            return
+        try:
+            self.node.sdo[0x1000].raw  # noqa: B018 - a node without heartbeat still answers SDO
+        except (canopen.SdoCommunicationError, canopen.SdoAbortedError):
+            raise DriveError(
+                f"no node {self.node_id} on the bus: no boot-up or heartbeat within {timeout_s:g} s "
+                "and no SDO answer"
+            ) from None
+
+    def identity(self) -> dict[str, object]:
+        """Device type, name, software version and the identity object."""
+        sdo = self.node.sdo
+        return {
+            "device_type": int(sdo[0x1000].raw),
+            "device_name": str(sdo[0x1008].raw),
+            "software_version": str(sdo[0x100A].raw),
+            "vendor_id": int(sdo[0x1018][1].raw),
+            "product_code": int(sdo[0x1018][2].raw),
+            "revision": int(sdo[0x1018][3].raw),
+            "serial": int(sdo[0x1018][4].raw),
+        }
+
+    def check_identity(self) -> dict[str, object]:
+        ident = self.identity()
+        if ident["device_type"] != CIA402_SERVO_DEVICE_TYPE:
+            raise DriveError(
+                f"node {self.node_id} is not a CiA 402 servo drive (device type 0x{ident['device_type']:08X})"
+            )
+        return ident
+
+    # ------------------------------------------------------------------ host heartbeat and watchdog
+    def start_heartbeat(self, period_s: float = 0.05) -> None:
+        """Send the host's heartbeat (operational) every `period_s`."""
+        self.stop_heartbeat()
+        self._heartbeat_task = self.network.send_periodic(0x700 + self.host_node_id, [5], period_s)
+
+    def stop_heartbeat(self) -> None:
+        if self._heartbeat_task is not None:
+            self._heartbeat_task.stop()
+            self._heartbeat_task = None
+
+    def arm_watchdog(self, timeout_ms: int) -> None:
+        """Make the drive watch the host's heartbeat (0x1016): silence for `timeout_ms` disables it."""
+        self.node.sdo[0x1016][1].raw = (self.host_node_id << 16) | int(timeout_ms)
+
+    def disarm_watchdog(self) -> None:
+        self.node.sdo[0x1016][1].raw = 0
+
+    # ------------------------------------------------------------------ parameters
+    def _variable(self, name: str) -> canopen.sdo.base.Variable:
+        group, _, field = name.partition(".")
+        try:
+            return self.node.sdo[group][field]
+        except KeyError:
+            raise DriveError(f"the drive has no parameter '{name}'") from None
+
+    def get(self, name: str) -> float | int | str:
+        """Read parameter `name` (``group.field``); choices come back as their names."""
+        var = self._variable(name)
+        raw = var.raw
+        choices = _choices(var.od)
+        if choices:
+            return choices.get(int(raw), int(raw))
+        return raw
+
+    def set(self, name: str, value: float | int | str) -> None:
+        """Write parameter `name`; a refused write raises DriveError with the drive's reason."""
+        var = self._variable(name)
+        if isinstance(value, str):
+            lookup = {text: code for code, text in _choices(var.od).items()}
+            if value not in lookup:
+                raise DriveError(f"parameter '{name}' has no choice {value!r} (allowed: {', '.join(lookup)})")
+            value = lookup[value]
+        try:
+            var.raw = value
+        except canopen.SdoAbortedError as error:
+            raise DriveError(f"the drive refused {name} = {value!r}: {self.last_error()} ({error})") from None
+
+    def set_many(self, values: Mapping[str, float | int | str]) -> None:
+        for name, value in values.items():
+            self.set(name, value)
+
+    def writable_names(self) -> list[str]:
+        """Every writable parameter of the table, as ``group.field``."""
+        names = []
+        for index in self.node.object_dictionary:
+            obj = self.node.object_dictionary[index]
+            if index in PARAMETER_INDICES and isinstance(obj, ODRecord):
+                names += [f"{obj.name}.{sub.name}" for sub in obj.values() if sub.subindex and sub.writable]
+        return names
+
+    def read_all(self) -> dict[str, float | int | str]:
+        """All writable parameters (the backup a session restores)."""
+        return {name: self.get(name) for name in self.writable_names()}
+
+    def motor_data(self) -> MotorData:
+        """The drive's read-only motor and timing data: what a tool may know, nothing of the load."""
+        sdo = self.node.sdo
+        return MotorData(
+            J=float(sdo["motor"]["J"].raw),
+            kt=float(sdo["motor"]["kt"].raw),
+            R=float(sdo["motor"]["R"].raw),
+            L=float(sdo["motor"]["L"].raw),
+            i_max=float(sdo["motor"]["i_max"].raw),
+            encoder_counts=int(sdo["encoder"]["counts"].raw),
+            dc_bus_v=float(sdo["drive"]["dc_bus_v"].raw),
+            current_loop_hz=float(sdo["current_loop"]["bandwidth_hz"].raw),
+        )
+
+    def save(self) -> None:
+        """Store the parameters in the drive (0x1010 "save")."""
+        self.node.sdo[0x1010][1].raw = SIGNATURE_SAVE
+
+    def restore_defaults(self) -> None:
+        """Restore the factory defaults (0x1011 "load")."""
+        self.node.sdo[0x1011][1].raw = SIGNATURE_LOAD
+
+    # ------------------------------------------------------------------ session
+    def open_session(self) -> None:
+        self.node.sdo["session"]["command"].raw = 1
+
+    def commit_session(self) -> None:
+        self.node.sdo["session"]["command"].raw = 2
+
+    def abort_session(self) -> None:
+        """The drive restores the parameters it had when the session opened."""
+        self.node.sdo["session"]["command"].raw = 3
+
+    def session_open(self) -> bool:
+        return bool(self.node.sdo["session"]["state"].raw)
+
+    # ------------------------------------------------------------------ state and commands
+    def status(self) -> DriveState:
+        sdo = self.node.sdo
+        bits = int(sdo["drive_status"]["faults"].raw)
+        return DriveState(
+            state=DRIVE_STATES[int(sdo["drive_status"]["state"].raw)],
+            faults=tuple(name for bit, name in FAULT_BITS.items() if bits & bit),
+            tick=int(sdo["drive_status"]["tick"].raw),
+            last_error=str(sdo["drive_status"]["last_error"].raw),
+        )
+
+    def last_error(self) -> str:
+        try:
+            return str(self.node.sdo["drive_status"]["last_error"].raw)
+        except canopen.SdoCommunicationError:
+            return "no answer"
+
+    def set_operational(self) -> None:
+        self.node.nmt.state = "OPERATIONAL"
+
+    def enable(self) -> None:
+        """CiA 402 to OPERATION ENABLED (profile velocity mode)."""
+        self.node.sdo[0x6060].raw = 3
+        self._controlword_path([0x06, 0x07, 0x0F])
+        if self.status().state != "enabled":
+            raise DriveError(f"the drive did not enable: {self.status()}")
+
+    def disable(self) -> None:
+        """CiA 402 to SWITCH ON DISABLED (power stage off)."""
+        self.node.sdo[0x6040].raw = 0x00
+
+    def reset_fault(self) -> None:
+        self.node.sdo[0x6040].raw = 0x00
+        self.node.sdo[0x6040].raw = 0x80
+
+    def _controlword_path(self, words: list[int]) -> None:
+        for word in words:
+            self.node.sdo[0x6040].raw = word
+
+    def set_velocity(self, velocity_rad_s: float) -> None:
+        """Target velocity (0x60FF, S300 units on the bus)."""
+        self.node.sdo[0x60FF].raw = round(velocity_rad_s / VELOCITY_UNIT_RAD_S)
+
+    def start_excitation(self) -> int:
+        """Start the configured excitation; returns the tick of its first sample."""
+        try:
+            self.node.sdo["excitation_control"]["command"].raw = 1
+        except canopen.SdoAbortedError as error:
+            raise DriveError(f"the drive refused the excitation: {self.last_error()} ({error})") from None
+        return int(self.node.sdo["excitation_control"]["start_tick"].raw)
+
+    def stop_excitation(self) -> None:
+        self.node.sdo["excitation_control"]["command"].raw = 0
+
+    def excitation_running(self) -> bool:
+        return bool(self.node.sdo["excitation_control"]["running"].raw)
+
+    def excitation_end_reason(self) -> str:
+        return EXCITATION_END_REASONS[int(self.node.sdo["excitation_control"]["end_reason"].raw)]
+
+    def configure_stream(self, enabled: bool, decimation: int = 1) -> None:
+        self.node.sdo["stream"]["decimation"].raw = decimation
+        self.node.sdo["stream"]["enable"].raw = int(enabled)
+
+    def close(self) -> None:
+        self.stop_heartbeat()
+        self.network.unsubscribe(0x700 + self.node_id, self._on_heartbeat)
+        self.network.nodes.pop(self.node_id, None)
+
+
+def _choices(od_variable) -> dict[int, str]:
+    """A choice parameter's codes and names: the EDS has no field for them, so the drive lists them in the
+    object's description as ``0=off, 1=lag1, ...`` (canopen's value descriptions, where present, win)."""
+    if od_variable.value_descriptions:
+        return dict(od_variable.value_descriptions)
+    return {int(code): text for code, text in _CHOICE.findall(od_variable.description or "")}
+
+
+_CHOICE = re.compile(r"(\d+)=([A-Za-z_][A-Za-z0-9_]*)")
+
+
+def wait_until(predicate, timeout_s: float, poll_s: float = 0.01) -> bool:
+    """Poll `predicate` until true or `timeout_s` passes."""
+    deadline = time.monotonic() + timeout_s
+    while time.monotonic() < deadline:
+        if predicate():
+            return True
+        time.sleep(poll_s)
+    return bool(predicate())

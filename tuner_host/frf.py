@@ -1,0 +1,212 @@
+"""Frequency responses of the velocity loop from a periodic excitation (Krah 2004, step 1).
+
+The drive streams the velocity error e and the velocity estimate v per velocity tick (Ts_v = 1/4000 s);
+the host regenerates the excitation x the drive injected at the velocity command, so x is known exactly
+and serves as the *instrument* of the estimator: velocity noise enters both e and v (e = r - v) and
+biases a naive V/E, but it is uncorrelated with x.
+
+Units: velocities and the excitation in rad/s, frequencies in Hz, ticks are velocity ticks.
+"""
+
+from __future__ import annotations
+
+from dataclasses import dataclass
+
+import numpy as np
+
+from drive_emulator.excitation import ExcitationSpec, excitation_sequence
+from drive_emulator.timing import TS_V
+
+__all__ = ["LoopMeasurement", "estimate_loop", "naive_open_loop", "regenerate_excitation"]
+
+
+@dataclass(frozen=True)
+class LoopMeasurement:
+    """Open and closed loop measured at the excited bins.
+
+    Attributes
+    ----------
+    freq_hz : numpy.ndarray
+        Excited bin frequencies m / (N Ts_v), Hz, ascending as given.
+    L : numpy.ndarray
+        Open loop V/E (velocity error to velocity estimate), complex, dimensionless.
+    T : numpy.ndarray
+        Closed loop V/X (excitation at the velocity command to velocity estimate), complex.
+    coherence : numpy.ndarray
+        0..1, between the excitation and v at each bin over the periods used.
+    periods_used : int
+        Whole periods averaged.
+    periods_dropped : int
+        Periods (after the skipped transient) discarded because ticks were missing inside them.
+    """
+
+    freq_hz: np.ndarray
+    L: np.ndarray
+    T: np.ndarray
+    coherence: np.ndarray
+    periods_used: int
+    periods_dropped: int
+
+
+def regenerate_excitation(spec: ExcitationSpec, tick: np.ndarray, start_tick: int) -> np.ndarray:
+    """The excitation the drive injected at each of `tick` (absolute velocity ticks).
+
+    Parameters
+    ----------
+    spec : ExcitationSpec
+        The drive's excitation settings (read back from it).
+    tick : numpy.ndarray
+        Absolute velocity-tick indices of the received samples, >= `start_tick`.
+    start_tick : int
+        Tick at which the excitation started (its sample 0).
+
+    Returns
+    -------
+    numpy.ndarray
+        Excitation values, rad/s (velocity injection) or A (current injection), shape of `tick`.
+    """
+    return excitation_sequence(spec).value_at(np.asarray(tick, dtype=np.int64) - int(start_tick))
+
+
+def _period_spectra(
+    tick: np.ndarray,
+    signals: tuple[np.ndarray, ...],
+    period_ticks: int,
+    bins: np.ndarray,
+    start_tick: int,
+    skip_periods: int,
+) -> tuple[list[np.ndarray], int, int]:
+    """DFTs at `bins` of each complete period of each signal: ([shape (P, n_bins)] per signal, P, dropped)."""
+    n = int(period_ticks)
+    if n < 2:
+        raise ValueError(f"period_ticks must be >= 2 (got {period_ticks})")
+    bins = np.asarray(bins, dtype=np.int64)
+    if bins.size == 0 or bins.min() < 0 or bins.max() > n // 2:
+        raise ValueError(f"bins must lie in 0 .. {n // 2} for a period of {n} ticks")
+    tick = np.asarray(tick, dtype=np.int64)
+    rel = tick - int(start_tick)
+    keep = rel >= skip_periods * n  # before the excitation, or in the transient
+    # Duplicated ticks (a re-sent frame) would count twice: keep the first of each.
+    rel_kept, first = np.unique(rel[keep], return_index=True)
+    values = [np.asarray(s, dtype=float)[keep][first] for s in signals]
+    if rel_kept.size == 0:
+        raise ValueError(
+            f"no samples after the {skip_periods} skipped period(s) of {n} ticks from tick {start_tick}"
+        )
+    period = rel_kept // n
+    count = np.bincount(period)
+    last_rel = int(rel_kept[-1])
+    p_all = np.arange(count.size)
+    # Ticks each period should hold up to the last received one: a period cut short by the end of
+    # the record is not a loss, a hole before the last tick is.
+    expected = np.clip(last_rel - p_all * n + 1, 0, n)
+    valid = p_all >= skip_periods
+    complete = valid & (count == n)
+    dropped = int(np.sum(valid & (count < expected)))
+    good = np.flatnonzero(complete)
+    spectra = []
+    in_good = np.isin(period, good)
+    for x in values:
+        block = x[in_good].reshape(good.size, n)  # rel_kept is sorted, so rows are periods in order
+        # rfft then pick: one O(N log N) pass per period beats a direct DFT at ~N/2 bins.
+        spectra.append(np.fft.rfft(block, axis=1)[:, bins])
+    return spectra, int(good.size), dropped
+
+
+def estimate_loop(
+    tick: np.ndarray,
+    e: np.ndarray,
+    v: np.ndarray,
+    excitation: np.ndarray,
+    period_ticks: int,
+    bins: np.ndarray,
+    start_tick: int,
+    skip_periods: int = 1,
+) -> LoopMeasurement:
+    """Open loop L = V/E and closed loop T = V/X from streamed samples, with x as the instrument.
+
+    The record is cut into whole periods aligned to `start_tick` (period p covers ticks
+    ``start_tick + p N .. start_tick + p N + N - 1``); the first `skip_periods` are skipped (transient);
+    every later period with a missing tick is dropped and counted. Per remaining period p and bin m::
+
+        L = sum_p conj(X_p) V_p / sum_p conj(X_p) E_p
+        T = sum_p conj(X_p) V_p / sum_p |X_p|^2
+        coherence = |sum_p conj(X_p) V_p|^2 / (sum_p |X_p|^2 sum_p |V_p|^2)
+
+    Noise on the velocity estimate is uncorrelated with x, so it averages out of both sums; a naive
+    sum conj(E) V / sum |E|^2 picks up -|S N|^2 in the numerator (the noise enters e with the opposite
+    sign) and is biased towards -1 where |L| is small.
+
+    Parameters
+    ----------
+    tick : numpy.ndarray
+        Absolute velocity-tick index of each sample (int), ascending, possibly with gaps (lost frames).
+    e, v : numpy.ndarray
+        Velocity error and velocity estimate at those ticks, rad/s.
+    excitation : numpy.ndarray
+        Excitation value at those ticks (regenerated by the host, see :func:`regenerate_excitation`),
+        rad/s at the velocity command.
+    period_ticks : int
+        Excitation period N, ticks.
+    bins : numpy.ndarray
+        Excited DFT bins m within one period (0 < m <= N/2), e.g. from ``excited_bins``.
+    start_tick : int
+        Absolute tick at which the excitation started.
+    skip_periods : int
+        Leading periods discarded as transient.
+
+    Returns
+    -------
+    LoopMeasurement
+
+    Raises
+    ------
+    ValueError
+        If fewer than 2 usable periods remain, or the arguments are inconsistent.
+    """
+    tick = np.asarray(tick)
+    for name, arr in (("e", e), ("v", v), ("excitation", excitation)):
+        if np.shape(arr) != tick.shape:
+            raise ValueError(f"{name} has shape {np.shape(arr)}, tick has {tick.shape}")
+    (X, E, V), used, dropped = _period_spectra(
+        tick, (excitation, e, v), period_ticks, bins, start_tick, skip_periods
+    )
+    if used < 2:
+        raise ValueError(
+            f"only {used} usable whole period(s) of {period_ticks} ticks after skipping {skip_periods} "
+            f"({dropped} dropped for missing ticks); need at least 2"
+        )
+    s_xv = np.sum(np.conj(X) * V, axis=0)
+    s_xe = np.sum(np.conj(X) * E, axis=0)
+    s_xx = np.sum(np.abs(X) ** 2, axis=0)
+    s_vv = np.sum(np.abs(V) ** 2, axis=0)
+    with np.errstate(divide="ignore", invalid="ignore"):
+        coherence = np.where(s_xx * s_vv > 0, np.abs(s_xv) ** 2 / (s_xx * s_vv), 0.0)
+    freq = np.asarray(bins, dtype=float) / (int(period_ticks) * TS_V)
+    return LoopMeasurement(
+        freq_hz=freq,
+        L=s_xv / s_xe,
+        T=s_xv / s_xx,
+        coherence=np.clip(coherence, 0.0, 1.0),
+        periods_used=used,
+        periods_dropped=dropped,
+    )
+
+
+def naive_open_loop(
+    tick: np.ndarray,
+    e: np.ndarray,
+    v: np.ndarray,
+    period_ticks: int,
+    bins: np.ndarray,
+    start_tick: int,
+    skip_periods: int = 1,
+) -> np.ndarray:
+    """The biased cross-spectral estimate sum conj(E_p) V_p / sum |E_p|^2 (for comparison only).
+
+    Same period handling as :func:`estimate_loop`; returns the complex open loop at `bins`.
+    """
+    (E, V), used, _ = _period_spectra(np.asarray(tick), (e, v), period_ticks, bins, start_tick, skip_periods)
+    if used < 2:
+        raise ValueError(f"only {used} usable whole period(s); need at least 2")
+    return np.sum(np.conj(E) * V, axis=0) / np.sum(np.abs(E) ** 2, axis=0)

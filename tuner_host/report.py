@@ -1,0 +1,843 @@
+"""The tuning report: report.json, the plots (PNG) and one self-contained report.html.
+
+The input is the report dictionary of a tuning run (schema ``servo-tune.report/1``): all quantities
+SI, frequencies in Hz, Kp in A/(rad/s), Tn in s (0 = integral off), complex arrays stored as
+``{"re": [...], "im": [...]}``. Loop definitions follow ``drive-model.md``: open loop L = V/E,
+closed loop T = L/(1+L); the peaking oval of the Nichols chart is the contour |T| = target peaking.
+
+Metric values may be missing (None), NaN or infinite (e.g. no phase crossover: gain margin inf);
+they are shown as "—" (missing) or "∞". report.json never holds NaN or Infinity: :func:`to_json_safe`
+turns them into null. Optional curves (before, verified, step, gain increase) that are missing or null
+simply leave out their lines or their plot.
+"""
+
+from __future__ import annotations
+
+import base64
+import html
+import json
+import logging
+import math
+from collections.abc import Mapping, Sequence
+from pathlib import Path
+from typing import Any
+
+import matplotlib
+import numpy as np
+
+matplotlib.use("Agg")
+import matplotlib.pyplot as plt  # noqa: E402
+from rich.table import Table  # noqa: E402
+
+__all__ = [
+    "METRICS",
+    "PLOT_NAMES",
+    "complex_from_json",
+    "complex_to_json",
+    "console_table",
+    "crossover_hz",
+    "peaking_oval",
+    "to_json_safe",
+    "write_html",
+    "write_plots",
+    "write_report",
+]
+
+log = logging.getLogger(__name__)
+
+SCHEMA = "servo-tune.report/1"
+DPI = 150
+FIGSIZE = (8.0, 6.0)
+PLOT_NAMES: tuple[str, ...] = (
+    "open_loop_bode",
+    "closed_loop_bode",
+    "nichols",
+    "coherence",
+    "gain_increase",
+    "step_response",
+)
+
+# (key, label, format, unit) of the loop metrics M
+METRICS: tuple[tuple[str, str, str, str], ...] = (
+    ("bandwidth_hz", "Bandwidth (-3 dB)", "{:.1f}", "Hz"),
+    ("peaking_db", "Peaking (max |T|)", "{:.2f}", "dB"),
+    ("gain_margin_db", "Gain margin", "{:.1f}", "dB"),
+    ("phase_margin_deg", "Phase margin", "{:.1f}", "°"),
+    ("crossover_hz", "Crossover (|L| = 1)", "{:.1f}", "Hz"),
+)
+STEP_METRICS: tuple[tuple[str, str, str, float, str], ...] = (
+    ("overshoot_pct", "Overshoot", "{:.1f}", 1.0, "%"),
+    ("rise_time_s", "Rise time (10-90 %)", "{:.2f}", 1e3, "ms"),
+    ("settling_time_s", "Settling time", "{:.2f}", 1e3, "ms"),
+)
+# Which fields each filter type uses (drive-model.md, "Current setpoint filters")
+FILTER_FIELDS_USED: dict[str, tuple[str, ...]] = {
+    "off": (),
+    "lag1": ("fZ", "fP"),
+    "lag2": ("fZ", "fP", "DZ", "DP"),
+    "notch": ("fN", "Dz", "Dp"),
+    "lowpass1": ("fP",),
+    "lowpass2": ("fP", "DP"),
+}
+MISSING = "—"
+
+COLORS = {"before": "tab:gray", "predicted": "tab:blue", "verified": "tab:red"}
+
+
+# --------------------------------------------------------------------------------------------------
+# JSON
+# --------------------------------------------------------------------------------------------------
+def complex_to_json(z: np.ndarray) -> dict:
+    """A complex array as ``{"re": [...], "im": [...]}`` (plain Python floats, exact)."""
+    a = np.asarray(z, dtype=complex).ravel()
+    return {"re": a.real.tolist(), "im": a.imag.tolist()}
+
+
+def complex_from_json(d: dict) -> np.ndarray:
+    """The complex array of ``{"re": [...], "im": [...]}``; null entries (NaN/inf in JSON) become NaN.
+
+    A complex array passed in is returned as such (so callers may hold either form).
+    """
+    if isinstance(d, np.ndarray):
+        return d.astype(complex)
+    if not isinstance(d, Mapping) or "re" not in d or "im" not in d:
+        raise ValueError(
+            f"a complex array needs the form {{'re': [...], 'im': [...]}}, got {type(d).__name__}"
+        )
+    re = np.array([np.nan if v is None else v for v in d["re"]], dtype=float)
+    im = np.array([np.nan if v is None else v for v in d["im"]], dtype=float)
+    if re.shape != im.shape:
+        raise ValueError(f"complex array: 're' has {re.size} values but 'im' has {im.size}")
+    return re + 1j * im
+
+
+def to_json_safe(obj: Any) -> Any:
+    """``obj`` in plain JSON types: NaN/inf -> None, numpy scalars and arrays -> Python, complex arrays
+    -> ``{"re", "im"}``, tuples -> lists, Paths -> str, mapping keys -> str."""
+    if obj is None or isinstance(obj, (bool, str)):
+        return obj
+    if isinstance(obj, np.bool_):
+        return bool(obj)
+    if isinstance(obj, (int, np.integer)):
+        return int(obj)
+    if isinstance(obj, (float, np.floating)):
+        value = float(obj)
+        return value if math.isfinite(value) else None
+    if isinstance(obj, (complex, np.complexfloating)):
+        return {"re": to_json_safe(obj.real), "im": to_json_safe(obj.imag)}
+    if isinstance(obj, np.ndarray):
+        if np.iscomplexobj(obj):
+            return to_json_safe(complex_to_json(obj))
+        return [to_json_safe(v) for v in obj.tolist()]
+    if isinstance(obj, Mapping):
+        return {str(k): to_json_safe(v) for k, v in obj.items()}
+    if isinstance(obj, (list, tuple, set, frozenset)):
+        return [to_json_safe(v) for v in obj]
+    if isinstance(obj, Path):
+        return str(obj)
+    raise TypeError(f"cannot write a {type(obj).__name__} to JSON")
+
+
+# --------------------------------------------------------------------------------------------------
+# Small helpers
+# --------------------------------------------------------------------------------------------------
+def _get(d: Any, *keys: str) -> Any:
+    """``d[k1][k2]...`` or None where anything on the way is missing."""
+    for key in keys:
+        if not isinstance(d, Mapping):
+            return None
+        d = d.get(key)
+    return d
+
+
+def _number(v: Any) -> float | None:
+    """``v`` as float, or None when missing / not a number (NaN stays NaN, inf stays inf)."""
+    if v is None or isinstance(v, bool):
+        return None
+    try:
+        return float(v)
+    except (TypeError, ValueError):
+        return None
+
+
+def _finite(v: Any) -> float | None:
+    x = _number(v)
+    return x if x is not None and math.isfinite(x) else None
+
+
+def _fmt(v: Any, spec: str = "{:.4g}", unit: str = "", scale: float = 1.0) -> str:
+    x = _number(v)
+    if x is None:
+        return MISSING if v is None else str(v)
+    if math.isnan(x):
+        return MISSING
+    if math.isinf(x):
+        return "∞" if x > 0 else "-∞"
+    text = spec.format(x * scale)
+    if not unit:
+        return text
+    return f"{text}{unit}" if unit in ("°", "%") else f"{text} {unit}"
+
+
+def _array(v: Any) -> np.ndarray | None:
+    if v is None:
+        return None
+    a = np.asarray(v, dtype=float).ravel()
+    return a if a.size else None
+
+
+def _complex(v: Any) -> np.ndarray | None:
+    if v is None:
+        return None
+    z = complex_from_json(v)
+    return z if z.size else None
+
+
+def _db(z: np.ndarray) -> np.ndarray:
+    with np.errstate(divide="ignore", invalid="ignore"):
+        return 20.0 * np.log10(np.abs(z))
+
+
+def _phase_deg(z: np.ndarray, ref_index: int = 0) -> np.ndarray:
+    """Unwrapped phase in degrees, shifted by a multiple of 360 so the value at ``ref_index`` lies in
+    (-360, 0]. NaN bins are bridged (the unwrap runs over the finite ones)."""
+    phase = np.full(z.shape, np.nan)
+    ok = np.isfinite(z)
+    if not ok.any():
+        return phase
+    phase[ok] = np.degrees(np.unwrap(np.angle(z[ok])))
+    ref_index = min(max(ref_index, 0), z.size - 1)
+    ref = phase[ref_index] if ok[ref_index] else phase[ok][0]
+    phase -= 360.0 * math.ceil(ref / 360.0)
+    return phase
+
+
+def crossover_hz(freq_hz: np.ndarray, L: np.ndarray) -> float | None:
+    """The lowest frequency where |L| falls through 1 (0 dB), interpolated linearly in log f and dB."""
+    f = np.asarray(freq_hz, dtype=float)
+    mag = _db(np.asarray(L, dtype=complex))
+    for k in range(f.size - 1):
+        a, b = mag[k], mag[k + 1]
+        if np.isfinite(a) and np.isfinite(b) and a >= 0.0 > b:
+            x = a / (a - b)
+            return float(10.0 ** (np.log10(f[k]) + x * (np.log10(f[k + 1]) - np.log10(f[k]))))
+    return None
+
+
+def peaking_oval(peaking_db: float, n: int = 721) -> tuple[np.ndarray, np.ndarray, np.ndarray]:
+    """The Nichols-chart contour |L/(1+L)| = M for M = 10^(peaking_db/20) > 1.
+
+    In the L-plane these points form the circle with center -M^2/(M^2-1) and radius M/(M^2-1); it
+    lies wholly in Re L < 0, so its phase stays within (-270, -90) deg. Returns ``(L, phase_deg,
+    gain_db)``, a closed curve of ``n`` points (first = last), phase in (-360, 0].
+    """
+    if not (math.isfinite(peaking_db) and peaking_db > 0.0):
+        raise ValueError(f"the peaking oval needs a peaking > 0 dB, got {peaking_db!r}")
+    if n < 8:
+        raise ValueError(f"the peaking oval needs at least 8 points, got {n}")
+    M = 10.0 ** (peaking_db / 20.0)
+    center = -(M * M) / (M * M - 1.0)
+    radius = M / (M * M - 1.0)
+
+    def chart(theta: np.ndarray) -> tuple[np.ndarray, np.ndarray, np.ndarray]:
+        L = center + radius * np.exp(1j * theta)
+        return L, np.mod(np.degrees(np.angle(L)), 360.0) - 360.0, 20.0 * np.log10(np.abs(L))
+
+    # uniform in the circle's angle crowds the far side and thins the near side on the chart: place the
+    # points evenly by arc length on the Nichols chart (deg and dB), each still exactly on the circle
+    theta_fine = np.linspace(0.0, 2.0 * np.pi, 20 * n + 1)
+    _, p_fine, g_fine = chart(theta_fine)
+    arc = np.concatenate(([0.0], np.cumsum(np.hypot(np.diff(p_fine), np.diff(g_fine)))))
+    theta = np.interp(np.linspace(0.0, arc[-1], n), arc, theta_fine)
+    theta[0], theta[-1] = 0.0, 0.0  # closed: first = last
+    return chart(theta)
+
+
+def _filters_from_params(params: Mapping[str, Any] | None) -> list[dict]:
+    """The active filters of a drive parameter table (``filterN.type``, ``filterN.fZ``, ...)."""
+    if not isinstance(params, Mapping):
+        return []
+    slots = sorted({k.split(".")[0] for k in params if k.startswith("filter") and k.endswith(".type")})
+    out = []
+    for slot in slots:
+        kind = params.get(f"{slot}.type")
+        if not kind or kind == "off":
+            continue
+        entry = {"type": kind}
+        for field in FILTER_FIELDS_USED.get(kind, ()):
+            entry[field] = params.get(f"{slot}.{field}")
+        out.append(entry)
+    return out
+
+
+def _param(params: Mapping[str, Any] | None, name: str) -> Any:
+    if not isinstance(params, Mapping):
+        return None
+    for key in (f"velocity_loop.{name}", name):
+        if key in params:
+            return params[key]
+    return None
+
+
+def _filter_text(f: Mapping[str, Any]) -> str:
+    kind = str(f.get("type", "?"))
+    fields = FILTER_FIELDS_USED.get(kind) or tuple(k for k in f if k != "type")
+    parts = [kind]
+    for field in fields:
+        unit = "Hz" if field.startswith("f") else ""
+        parts.append(f"{field} {_fmt(f.get(field), '{:.4g}', unit)}")
+    return " ".join(parts)
+
+
+def _filters_text(filters: Sequence[Mapping[str, Any]] | None, sep: str = "; ") -> str:
+    filters = [f for f in (filters or []) if f and f.get("type") not in (None, "off")]
+    return sep.join(_filter_text(f) for f in filters) if filters else "none"
+
+
+def _tn_text(tn: Any) -> str:
+    x = _number(tn)
+    if x == 0.0:
+        return "off"
+    return _fmt(tn, "{:.2f}", "ms", 1e3)
+
+
+def _kp_text(kp: Any) -> str:
+    return _fmt(kp, "{:.4g}", "A/(rad/s)")
+
+
+def _columns(report: Mapping[str, Any]) -> dict[str, dict[str, Any]]:
+    """Metrics and settings of the three columns before / predicted / verified."""
+    before_params = _get(report, "before", "params")
+    result = report.get("result") or {}
+    return {
+        "before": {
+            "metrics": _get(report, "before", "metrics") or {},
+            "Kp": _param(before_params, "Kp"),
+            "Tn": _param(before_params, "Tn"),
+            "filters": _filters_from_params(before_params),
+        },
+        "predicted": {
+            "metrics": report.get("predicted") or {},
+            "Kp": result.get("Kp"),
+            "Tn": result.get("Tn"),
+            "filters": result.get("filters") or [],
+        },
+        "verified": {
+            "metrics": report.get("verified") or {},
+            "Kp": result.get("Kp"),
+            "Tn": result.get("Tn"),
+            "filters": result.get("filters") or [],
+        },
+    }
+
+
+# --------------------------------------------------------------------------------------------------
+# Plots
+# --------------------------------------------------------------------------------------------------
+def _loop_curves(report: Mapping[str, Any], which: str) -> list[tuple[str, np.ndarray, np.ndarray]]:
+    """(label, freq_hz, response) of the before / predicted / verified curves of L or T that exist."""
+    curves = report.get("curves") or {}
+    freq = _array(curves.get("freq_hz"))
+    vfreq = _array(curves.get("verified_freq_hz"))
+    if vfreq is None:
+        vfreq = freq
+    out = []
+    names = ("before", "predicted", "verified") if which == "L" else ("predicted", "verified")
+    for name in names:
+        z = _complex(curves.get(f"{name}_{which}"))
+        f = vfreq if name == "verified" else freq
+        if z is None or f is None:
+            continue
+        if z.size != f.size:
+            raise ValueError(f"curves.{name}_{which} has {z.size} points, its frequency grid {f.size}")
+        out.append((name, f, z))
+    return out
+
+
+def _style(ax: Any, xlabel: str | None = None, ylabel: str | None = None) -> None:
+    if xlabel:
+        ax.set_xlabel(xlabel)
+    if ylabel:
+        ax.set_ylabel(ylabel)
+    ax.grid(True, which="major", alpha=0.6)
+    ax.grid(True, which="minor", alpha=0.2)
+
+
+def _save(fig: Any, path: Path) -> Path:
+    try:
+        fig.savefig(path, dpi=DPI)
+    finally:
+        plt.close(fig)
+    return path
+
+
+def _ylim_db(ax: Any, arrays: Sequence[np.ndarray], low: float = -60.0, high: float = 60.0) -> None:
+    values = np.concatenate([a[np.isfinite(a)] for a in arrays]) if arrays else np.array([])
+    if values.size:
+        lo = max(low, float(values.min()) - 3.0)
+        hi = min(high, float(values.max()) + 3.0)
+        if hi > lo:
+            ax.set_ylim(lo, hi)
+
+
+def _plot_open_loop(report: Mapping[str, Any], path: Path) -> Path | None:
+    curves = _loop_curves(report, "L")
+    if not curves:
+        return None
+    fig, (ax_m, ax_p) = plt.subplots(2, 1, sharex=True, figsize=FIGSIZE, layout="constrained")
+    mags, phases = [], []
+    for i, (name, f, L) in enumerate(curves):
+        mag = _db(L)
+        fc = crossover_hz(f, L)
+        ref = int(np.argmin(np.abs(f - fc))) if fc else 0
+        phase = _phase_deg(L, ref)
+        mags.append(mag)
+        phases.append(phase)
+        color = COLORS[name]
+        ax_m.semilogx(f, mag, color=color, label=name)
+        ax_p.semilogx(f, phase, color=color, label=name)
+        if fc:
+            pm = float(np.interp(np.log10(fc), np.log10(f), phase)) + 180.0
+            ax_m.plot([fc], [0.0], "o", color=color, ms=6, label=f"{name} crossover {fc:.1f} Hz")
+            ax_p.plot([fc], [pm - 180.0], "o", color=color, ms=6)
+            ax_p.annotate(
+                f"PM {pm:.0f}°",
+                (fc, pm - 180.0),
+                textcoords="offset points",
+                xytext=(8, 8 + 12 * i),
+                color=color,
+                fontsize=8,
+            )
+    ax_m.axhline(0.0, color="k", lw=0.9, ls="--", label="0 dB")
+    ax_p.axhline(-180.0, color="k", lw=0.9, ls="--", label="-180°")
+    _ylim_db(ax_m, mags)
+    finite = np.concatenate([p[np.isfinite(p)] for p in phases])
+    lo = max(-720.0, 90.0 * math.floor(min(float(finite.min()), -180.0) / 90.0)) if finite.size else -360.0
+    hi = min(180.0, 90.0 * math.ceil(max(float(finite.max()), -90.0) / 90.0)) if finite.size else 0.0
+    ax_p.set_ylim(lo, hi)
+    ax_p.set_yticks(np.arange(lo, hi + 1.0, 90.0))
+    _style(ax_m, ylabel="|L| [dB]")
+    _style(ax_p, xlabel="Frequency [Hz]", ylabel="Phase of L [deg]")
+    ax_m.legend(loc="lower left", fontsize=8, ncol=2)
+    ax_p.legend(loc="lower left", fontsize=8, ncol=2)
+    ax_m.set_title(f"Open loop L = V/E, node {report.get('node_id', '?')}")
+    return _save(fig, path)
+
+
+def _plot_closed_loop(report: Mapping[str, Any], path: Path) -> Path | None:
+    curves = _loop_curves(report, "T")
+    if not curves:
+        return None
+    target = _finite(_get(report, "target", "peaking_db"))
+    fig, (ax_m, ax_p) = plt.subplots(2, 1, sharex=True, figsize=FIGSIZE, layout="constrained")
+    mags = []
+    for name, f, T in curves:
+        mag = _db(T)
+        mags.append(mag)
+        phase = _phase_deg(T, 0)
+        if np.isfinite(phase[0]) and phase[0] < -180.0:
+            phase += 360.0  # T starts near 0 deg
+        color = COLORS[name]
+        bw = _finite(_get(report, name, "bandwidth_hz"))
+        label = f"{name}" + (f" (bandwidth {bw:.1f} Hz)" if bw else "")
+        ax_m.semilogx(f, mag, color=color, label=label)
+        ax_p.semilogx(f, phase, color=color, label=name)
+        if bw:
+            ax_m.plot([bw], [-3.0], "o", color=color, ms=6)
+    ax_m.axhline(-3.0, color="k", lw=0.9, ls="--", label="-3 dB")
+    if target is not None:
+        ax_m.axhline(target, color="tab:orange", lw=1.2, ls="-.", label=f"peaking target {target:g} dB")
+        mags.append(np.array([target]))
+    _ylim_db(ax_m, mags, low=-40.0, high=20.0)
+    _style(ax_m, ylabel="|T| [dB]")
+    _style(ax_p, xlabel="Frequency [Hz]", ylabel="Phase of T [deg]")
+    ax_m.legend(loc="lower left", fontsize=8)
+    ax_p.legend(loc="lower left", fontsize=8)
+    ax_m.set_title("Closed loop T = V/R = L/(1+L)")
+    return _save(fig, path)
+
+
+def _plot_nichols(report: Mapping[str, Any], path: Path) -> Path | None:
+    curves = [c for c in _loop_curves(report, "L") if c[0] != "before"]
+    if not curves:
+        return None
+    target = _finite(_get(report, "target", "peaking_db"))
+    fig, ax = plt.subplots(figsize=FIGSIZE, layout="constrained")
+    gains = []
+    for i, (name, f, L) in enumerate(curves):
+        fc = crossover_hz(f, L)
+        ref = int(np.argmin(np.abs(f - fc))) if fc else 0
+        phase = _phase_deg(L, ref)
+        gain = _db(L)
+        inside = (phase >= -360.0) & (phase <= 0.0)
+        gains.append(gain[inside])
+        ax.plot(phase, gain, color=COLORS[name], label=f"{name} L")
+        # frequency labels at a few decades along the curve
+        for fmark in (10.0, 30.0, 100.0, 300.0, 1000.0):
+            if f[0] <= fmark <= f[-1]:
+                k = int(np.argmin(np.abs(np.log10(f) - np.log10(fmark))))
+                if inside[k] and np.isfinite(gain[k]):
+                    ax.plot(phase[k], gain[k], ".", color=COLORS[name], ms=7)
+                    if i:
+                        continue  # label the frequencies on the first curve only
+                    ax.annotate(
+                        f"{fmark:g} Hz",
+                        (phase[k], gain[k]),
+                        textcoords="offset points",
+                        xytext=(4, 3),
+                        fontsize=7,
+                        color=COLORS[name],
+                    )
+    if target is not None and target > 0.0:
+        _, ophase, ogain = peaking_oval(target)
+        ax.fill(ophase, ogain, color="tab:orange", alpha=0.15)
+        ax.plot(ophase, ogain, color="tab:orange", lw=1.5, label=f"peaking oval |T| = {target:g} dB")
+        gains.append(ogain)
+    ax.plot([-180.0], [0.0], "X", color="k", ms=10, label="critical point (-180°, 0 dB)")
+    ax.axvline(-180.0, color="k", lw=0.7, ls=":")
+    ax.axhline(0.0, color="k", lw=0.7, ls=":")
+    ax.set_xlim(-360.0, 0.0)
+    ax.set_xticks(np.arange(-360.0, 1.0, 45.0))
+    _ylim_db(ax, gains, low=-40.0, high=40.0)
+    _style(ax, xlabel="Open-loop phase [deg]", ylabel="Open-loop gain |L| [dB]")
+    ax.legend(loc="upper left", fontsize=8)
+    ax.set_title("Nichols chart of the open loop with the peaking oval")
+    return _save(fig, path)
+
+
+def _plot_coherence(report: Mapping[str, Any], path: Path) -> Path | None:
+    f = _array(_get(report, "measurement", "freq_hz"))
+    coh = _array(_get(report, "measurement", "coherence"))
+    if f is None or coh is None:
+        return None
+    if f.size != coh.size:
+        raise ValueError(f"measurement.coherence has {coh.size} points, measurement.freq_hz {f.size}")
+    fig, ax = plt.subplots(figsize=FIGSIZE, layout="constrained")
+    ax.semilogx(f, coh, color="tab:blue", lw=1.0, label="coherence")
+    low = coh < 0.9
+    if low.any():
+        ax.semilogx(f[low], coh[low], ".", color="tab:red", ms=3, label=f"below 0.9 ({int(low.sum())} bins)")
+    ax.axhline(0.9, color="tab:orange", ls="--", lw=1.2, label="0.9")
+    ax.set_ylim(0.0, 1.05)
+    _style(ax, xlabel="Frequency [Hz]", ylabel="Coherence [1]")
+    ax.legend(loc="lower left", fontsize=8)
+    exc = _get(report, "measurement", "excitation") or {}
+    kind = exc.get("kind", "?")
+    detail = f", {exc['prbs_bits']} bits / divider {exc.get('prbs_divider', 1)}" if "prbs_bits" in exc else ""
+    ax.set_title(f"Measurement coherence ({kind}{detail}, amplitude {_fmt(exc.get('amplitude'))})")
+    return _save(fig, path)
+
+
+def _plot_gain_increase(report: Mapping[str, Any], path: Path) -> Path | None:
+    gi = _get(report, "curves", "gain_increase")
+    if not isinstance(gi, Mapping):
+        return None
+    f = _array(gi.get("freq_hz"))
+    H = _complex(gi.get("H"))
+    if f is None or H is None:
+        return None
+    if f.size != H.size:
+        raise ValueError(f"curves.gain_increase.H has {H.size} points, its frequency grid {f.size}")
+    fig, ax = plt.subplots(figsize=FIGSIZE, layout="constrained")
+    mags = [_db(H)]
+    ax.semilogx(f, mags[0], color="tab:blue", lw=1.0, label="gain-increase effect |H| (measured)")
+    fit = _complex(gi.get("fit"))
+    lead = _get(report, "fit", "lead")
+    order = _get(report, "fit", "order")
+    if fit is not None and fit.size == f.size:
+        mags.append(_db(fit))
+        label = "lead fit"
+        if order and order != "none":
+            label += f" (installed inverted as {order})"
+        ax.semilogx(f, mags[-1], color="tab:red", lw=2.0, ls="--", label=label)
+    if isinstance(lead, Mapping):
+        for key, color in (("fZ", "tab:green"), ("fP", "tab:purple")):
+            fx = _finite(lead.get(key))
+            if fx:
+                ax.axvline(fx, color=color, ls=":", lw=1.5, label=f"{key} = {fx:.1f} Hz")
+        dc = _finite(lead.get("dc_gain_db"))
+        if dc is not None:
+            ax.axhline(dc, color="tab:gray", ls="-.", lw=1.0, label=f"DC gain {dc:.1f} dB")
+    ax.axhline(0.0, color="k", lw=0.7)
+    _ylim_db(ax, mags, low=-60.0, high=40.0)
+    _style(ax, xlabel="Frequency [Hz]", ylabel="|H| [dB]")
+    ax.legend(loc="best", fontsize=8)
+    residual = _finite(_get(report, "fit", "residual_db"))
+    extra = f", rms residual {residual:.2f} dB" if residual is not None else ""
+    ax.set_title(f"Gain-increase effect of the compliant load and lead fit{extra}")
+    return _save(fig, path)
+
+
+def _plot_step(report: Mapping[str, Any], path: Path) -> Path | None:
+    step = _get(report, "curves", "step")
+    if not isinstance(step, Mapping):
+        return None
+    t = _array(step.get("t_s"))
+    v = _array(step.get("v"))
+    if t is None or v is None:
+        return None
+    r = _array(step.get("r"))
+    fig, ax = plt.subplots(figsize=FIGSIZE, layout="constrained")
+    if r is not None and r.size == t.size:
+        ax.plot(t * 1e3, r, color="k", lw=1.2, ls="--", label="r (command)")
+    ax.plot(t * 1e3, v, color="tab:red", lw=1.2, label="v (velocity)")
+    sm = _get(report, "verified", "step") or {}
+    title = ", ".join(
+        f"{label} {_fmt(sm.get(key), spec, unit, scale)}" for key, label, spec, scale, unit in STEP_METRICS
+    )
+    _style(ax, xlabel="Time [ms]", ylabel="Velocity [rad/s]")
+    ax.legend(loc="lower right", fontsize=8)
+    ax.set_title(f"Velocity step response: {title}", fontsize=10)
+    return _save(fig, path)
+
+
+_PLOTTERS = {
+    "open_loop_bode": _plot_open_loop,
+    "closed_loop_bode": _plot_closed_loop,
+    "nichols": _plot_nichols,
+    "coherence": _plot_coherence,
+    "gain_increase": _plot_gain_increase,
+    "step_response": _plot_step,
+}
+
+
+def write_plots(report: dict, out_dir: Path, *, strict: bool = False) -> dict[str, Path]:
+    """Write the PNGs whose data exist; returns {name: path} (names in :data:`PLOT_NAMES`).
+
+    A plot whose data are missing is left out. A plot that fails on malformed data is logged and left
+    out too, so a long tuning run still gets its report; ``strict=True`` raises instead.
+    """
+    out_dir = Path(out_dir)
+    out_dir.mkdir(parents=True, exist_ok=True)
+    written: dict[str, Path] = {}
+    for name in PLOT_NAMES:
+        try:
+            path = _PLOTTERS[name](report, out_dir / f"{name}.png")
+        except Exception:
+            plt.close("all")
+            if strict:
+                raise
+            log.warning("report: plot %s failed", name, exc_info=True)
+            continue
+        if path is not None:
+            written[name] = path
+    return written
+
+
+# --------------------------------------------------------------------------------------------------
+# HTML
+# --------------------------------------------------------------------------------------------------
+_CSS = """
+body { font-family: -apple-system, "Segoe UI", Helvetica, Arial, sans-serif; margin: 2em auto;
+       max-width: 1100px; color: #222; line-height: 1.4; }
+h1 { border-bottom: 2px solid #446; padding-bottom: .2em; }
+h2 { color: #335; margin-top: 1.6em; }
+table { border-collapse: collapse; margin: .5em 0 1em 0; }
+th, td { border: 1px solid #bbc; padding: .25em .7em; text-align: left; vertical-align: top; }
+th { background: #eef; }
+td.num { text-align: right; font-variant-numeric: tabular-nums; }
+.outcome { font-weight: bold; padding: .1em .5em; border-radius: .3em; }
+.outcome-tuned { background: #cfc; } .outcome-rolled_back { background: #fcc; }
+.outcome-dry_run { background: #ffc; }
+figure { margin: 1em 0; } figure img { max-width: 100%; border: 1px solid #ddd; }
+figcaption { color: #555; font-size: .9em; }
+ul.messages li { margin: .2em 0; }
+"""
+
+_CAPTIONS = {
+    "open_loop_bode": "Open-loop Bode plot |L| and phase: before, predicted and verified.",
+    "closed_loop_bode": "Closed-loop Bode plot |T| and phase with the -3 dB line and the peaking target.",
+    "nichols": "Nichols chart of the open loop with the peaking oval |T| = target.",
+    "coherence": "Coherence of the open-loop measurement.",
+    "gain_increase": "Gain-increase effect of the compliant load and the lead fit (paper fig. 12).",
+    "step_response": "Verified velocity step response.",
+}
+
+
+def _e(v: Any) -> str:
+    return html.escape(str(v), quote=True)
+
+
+def _table(header: Sequence[str], rows: Sequence[Sequence[str]], num_from: int = 1) -> str:
+    out = ["<table>", "<tr>" + "".join(f"<th>{_e(h)}</th>" for h in header) + "</tr>"]
+    for row in rows:
+        cells = []
+        for i, cell in enumerate(row):
+            cls = ' class="num"' if i >= num_from else ""
+            cells.append(f"<td{cls}>{_e(cell)}</td>")
+        out.append("<tr>" + "".join(cells) + "</tr>")
+    out.append("</table>")
+    return "\n".join(out)
+
+
+def _value_text(v: Any) -> str:
+    if isinstance(v, (float, np.floating)) or (isinstance(v, (int, np.integer)) and not isinstance(v, bool)):
+        return _fmt(v, "{:.6g}")
+    return MISSING if v is None else str(v)
+
+
+def _html_sections(report: Mapping[str, Any]) -> list[str]:
+    cols = _columns(report)
+    names = ("before", "predicted", "verified")
+    parts = []
+
+    outcome = str(report.get("outcome", "?"))
+    timing = report.get("timing") or {}
+    target = _get(report, "target", "peaking_db")
+    summary = [
+        ("Node", _value_text(report.get("node_id"))),
+        ("Plant", _value_text(report.get("plant"))),
+        ("Schema", _value_text(report.get("schema"))),
+        ("Peaking target", _fmt(target, "{:.2f}", "dB")),
+        ("Wall time", _fmt(timing.get("wall_s"), "{:.1f}", "s")),
+        ("Drive time", _fmt(timing.get("drive_time_s"), "{:.1f}", "s")),
+    ]
+    parts.append(
+        f'<p>Outcome: <span class="outcome outcome-{_e(outcome)}">{_e(outcome)}</span></p>'
+        + _table(("Item", "Value"), summary, num_from=9)
+    )
+
+    rows = []
+    for key, label, spec, unit in METRICS:
+        rows.append([label] + [_fmt(cols[n]["metrics"].get(key), spec, unit) for n in names])
+    rows.append(["Kp"] + [_kp_text(cols[n]["Kp"]) for n in names])
+    rows.append(["Tn"] + [_tn_text(cols[n]["Tn"]) for n in names])
+    rows.append(["Filters"] + [_filters_text(cols[n]["filters"]) for n in names])
+    parts.append("<h2>Loop metrics</h2>\n" + _table(("Quantity", "Before", "Predicted", "Verified"), rows))
+
+    step = _get(report, "verified", "step")
+    if isinstance(step, Mapping):
+        srows = [
+            [label, _fmt(step.get(key), spec, unit, scale)] for key, label, spec, scale, unit in STEP_METRICS
+        ]
+        parts.append("<h2>Verified step response</h2>\n" + _table(("Quantity", "Verified"), srows))
+
+    result = report.get("result") or {}
+    frows = []
+    for i, f in enumerate(result.get("filters") or [], start=1):
+        kind = str(f.get("type", "?"))
+        fields = FILTER_FIELDS_USED.get(kind) or tuple(k for k in f if k != "type")
+        text = ", ".join(
+            f"{k} = {_fmt(f.get(k), '{:.4g}', 'Hz' if k.startswith('f') else '')}" for k in fields
+        )
+        frows.append([str(i), kind, text])
+    gains = [
+        ["Kp", _kp_text(cols["before"]["Kp"]), _kp_text(result.get("Kp"))],
+        ["Tn", _tn_text(cols["before"]["Tn"]), _tn_text(result.get("Tn"))],
+    ]
+    parts.append("<h2>Gains</h2>\n" + _table(("Gain", "Before", "Result"), gains))
+    parts.append(
+        "<h2>Filters (result)</h2>\n"
+        + (_table(("Slot", "Type", "Parameters"), frows, num_from=9) if frows else "<p>No filters.</p>")
+    )
+
+    fit = report.get("fit") or {}
+    lead = fit.get("lead")
+    fit_rows = [["Order", _value_text(fit.get("order"))]]
+    if isinstance(lead, Mapping):
+        fit_rows += [
+            ["Lead fZ", _fmt(lead.get("fZ"), "{:.1f}", "Hz")],
+            ["Lead fP", _fmt(lead.get("fP"), "{:.1f}", "Hz")],
+            ["Lead DZ", _fmt(lead.get("DZ"), "{:.3g}")],
+            ["Lead DP", _fmt(lead.get("DP"), "{:.3g}")],
+            ["DC gain", _fmt(lead.get("dc_gain_db"), "{:.2f}", "dB")],
+        ]
+    else:
+        fit_rows.append(["Lead", "no lead fitted"])
+    fit_rows.append(["Residual (rms)", _fmt(fit.get("residual_db"), "{:.2f}", "dB")])
+    parts.append("<h2>Gain-increase fit</h2>\n" + _table(("Item", "Value"), fit_rows, num_from=9))
+
+    meas = report.get("measurement") or {}
+    mrows = [
+        ["Kp during measurement", _kp_text(meas.get("kp"))],
+        ["Samples", _value_text(meas.get("samples"))],
+        ["Lost samples", _value_text(meas.get("lost_samples"))],
+        ["Duration", _fmt(meas.get("duration_s"), "{:.2f}", "s")],
+    ]
+    coh = _array(meas.get("coherence"))
+    if coh is not None:
+        mrows.append(["Bins with coherence < 0.9", f"{int(np.sum(coh < 0.9))} of {coh.size}"])
+    for k, v in (meas.get("excitation") or {}).items():
+        mrows.append([f"Excitation {k}", _value_text(v)])
+    parts.append("<h2>Measurement</h2>\n" + _table(("Item", "Value"), mrows, num_from=9))
+
+    before_params = _get(report, "before", "params") or {}
+    after_params = report.get("after_params") or {}
+    prow = []
+    for name in sorted(set(before_params) | set(after_params)):
+        b, a = before_params.get(name), after_params.get(name)
+        prow.append([name, _value_text(b), _value_text(a), "changed" if b != a else ""])
+    if prow:
+        parts.append(
+            "<h2>Drive parameters</h2>\n" + _table(("Parameter", "Before", "After", ""), prow, num_from=9)
+        )
+
+    messages = report.get("messages") or []
+    items = "".join(f"<li>{_e(m)}</li>" for m in messages) or "<li>none</li>"
+    parts.append(f'<h2>Messages</h2>\n<ul class="messages">{items}</ul>')
+    return parts
+
+
+def write_html(report: dict, plots: dict[str, Path], path: Path) -> None:
+    """One self-contained HTML file: inline CSS, the PNGs embedded as base64 data URIs, the tables."""
+    title = f"Servo tuning report — node {report.get('node_id', '?')}"
+    if report.get("plant"):
+        title += f" ({report['plant']})"
+    body = [f"<h1>{_e(title)}</h1>"]
+    sections = _html_sections(report)
+    body += sections[:2]
+    if plots:
+        body.append("<h2>Plots</h2>")
+    for name in [n for n in PLOT_NAMES if n in plots] + [n for n in plots if n not in PLOT_NAMES]:
+        data = base64.b64encode(Path(plots[name]).read_bytes()).decode("ascii")
+        caption = _CAPTIONS.get(name, name)
+        body.append(
+            f'<figure id="{_e(name)}"><img alt="{_e(caption)}" src="data:image/png;base64,{data}">'
+            f"<figcaption>{_e(caption)}</figcaption></figure>"
+        )
+    body += sections[2:]
+    doc = (
+        '<!DOCTYPE html>\n<html lang="en">\n<head>\n<meta charset="utf-8">\n'
+        f"<title>{_e(title)}</title>\n<style>{_CSS}</style>\n</head>\n<body>\n"
+        + "\n".join(body)
+        + "\n</body>\n</html>\n"
+    )
+    Path(path).write_text(doc, encoding="utf-8")
+
+
+def write_report(report: dict, out_dir: Path) -> dict[str, Path]:
+    """Write report.json, the PNGs and report.html into ``out_dir``; returns {"json", "html", plot names}."""
+    out_dir = Path(out_dir)
+    out_dir.mkdir(parents=True, exist_ok=True)
+    json_path = out_dir / "report.json"
+    json_path.write_text(json.dumps(to_json_safe(report), indent=1, allow_nan=False) + "\n", encoding="utf-8")
+    plots = write_plots(report, out_dir)
+    html_path = out_dir / "report.html"
+    write_html(report, plots, html_path)
+    return {"json": json_path, **plots, "html": html_path}
+
+
+# --------------------------------------------------------------------------------------------------
+# Console
+# --------------------------------------------------------------------------------------------------
+def console_table(report: dict) -> Table:
+    """The final table, columns before / predicted / verified, rows bandwidth, peaking, gain margin,
+    phase margin, crossover, filter, Kp, Tn."""
+    cols = _columns(report)
+    names = ("before", "predicted", "verified")
+    outcome = report.get("outcome", "?")
+    caption = f"outcome: {outcome}"
+    if outcome == "rolled_back":
+        caption += " (the drive keeps the original parameters)"
+    elif outcome == "dry_run":
+        caption += " (nothing written to the drive)"
+    table = Table(title=f"Velocity loop, node {report.get('node_id', '?')}", caption=caption)
+    table.add_column("Quantity", style="bold")
+    for n in names:
+        table.add_column(n.capitalize(), justify="right")
+    for key, label, spec, unit in METRICS:
+        table.add_row(label, *(_fmt(cols[n]["metrics"].get(key), spec, unit) for n in names))
+    table.add_row("Filter", *(_filters_text(cols[n]["filters"], sep="\n") for n in names))
+    table.add_row("Kp", *(_kp_text(cols[n]["Kp"]) for n in names))
+    table.add_row("Tn", *(_tn_text(cols[n]["Tn"]) for n in names))
+    return table

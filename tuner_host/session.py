@@ -1,0 +1,643 @@
+"""The Bode-plot auto-tuning session over CAN (Krah, PCIM 2004; drive-model.md, "The paper's procedure").
+
+``TuningSession.run()`` does, against one node:
+
+1. connect: find the node, check its identity, start the host heartbeat and arm the drive's watchdog,
+   open a commissioning session (the drive snapshots its parameters), back up every tunable parameter;
+2. measure the open loop: filters off, integral off, a measuring Kp from the motor data, PRBS at the
+   velocity command auto-ranged from small upward until the coherence is good while current and
+   velocity stay within limits; L = V/E by the excitation-instrument estimator; G = L / (C F);
+3. filter: the compliant load's gain-increase effect H = G / G_motor, a coherence-weighted lead fit,
+   none / lag1 / lag2 by the paper's rule, installed as the inverse (DZ = DP = 0.5); a notch or low
+   pass where a high-frequency resonance still limits the loop;
+4. PI by the peaking oval on the measured G (never an unstable or limit-violating prediction);
+5. write filters and gains in an order whose every intermediate state is predicted stable;
+6. verify: measure the new open and closed loop and a small velocity step; back off or roll back when
+   the measured peaking exceeds the target by more than 0.5 dB or the loop looks unstable;
+7. commit (and ``save``), or on any failure, timeout, fault or Ctrl-C: restore the backup and leave
+   the drive disabled and not exciting.
+"""
+
+from __future__ import annotations
+
+import contextlib
+import json
+import math
+import time
+from collections.abc import Callable
+from dataclasses import dataclass, field
+from pathlib import Path
+
+import canopen
+import numpy as np
+
+from drive_emulator.excitation import ExcitationSpec, excited_bins
+from drive_emulator.filters import FILTER_FIELDS, FilterSpec
+from drive_emulator.model import loop_metrics
+from drive_emulator.response import step_metrics
+from drive_emulator.timing import TS_V
+
+from .capture import StreamCapture, decode_capture
+from .client import DriveClient, DriveError, wait_until
+from .fit import choose_lag_filter, fit_lead, gain_increase_effect, motor_only_response, propose_hf_filter
+from .frf import LoopMeasurement, estimate_loop, regenerate_excitation
+from .pi_design import PIDesign, design_pi, predict
+
+REPORT_SCHEMA = "servo-tune.report/1"
+N_FILTER_SLOTS = 4
+AMPLITUDE_QUANTUM = (
+    1.0 / 64.0
+)  # excitation amplitudes exactly representable in REAL32, so host and drive agree
+
+
+class TuningError(RuntimeError):
+    """The session failed; the message says what happened and what was restored."""
+
+
+@dataclass
+class TuneOptions:
+    """Settings of a session.
+
+    Attributes
+    ----------
+    peaking_db : float
+        Target max |T|, dB (the peaking oval).
+    dry_run : bool
+        Measure and compute, but write nothing (the session is aborted at the end).
+    save : bool
+        Store the result in the drive (0x1010) after a successful verification.
+    velocity_offset : float
+        Constant velocity while measuring, rad/s (friction plants away from standstill).
+    current_share : float
+        Largest share of the current limit the excitation may use.
+    prbs_bits : int
+        PRBS register length of the first measurement (frequency resolution 4000 / (2^n - 1) Hz).
+    periods : int
+        Periods averaged in the final measurement (one more is run and dropped as transient).
+    max_lost_share : float
+        A measurement losing more samples than this share is an error.
+    watchdog_ms : int
+        The drive disables when the host's heartbeat is silent this long.
+    measure_crossover_hz : float
+        The measuring Kp makes the motor-only loop cross 0 dB here (low: stable with margin).
+    """
+
+    peaking_db: float = 1.0
+    dry_run: bool = False
+    save: bool = False
+    velocity_offset: float = 0.0
+    current_share: float = 0.3
+    prbs_bits: int = 11
+    periods: int = 4
+    max_lost_share: float = 0.05
+    watchdog_ms: int = 500
+    measure_crossover_hz: float = 20.0
+    step_size_rad_s: float = 5.0
+    plant_name: str | None = None
+
+
+Progress = Callable[[str, float], None]
+"""Called with a phase name and its share done (0..1)."""
+
+
+@dataclass
+class _Capture:
+    tick: np.ndarray
+    e: np.ndarray
+    v: np.ndarray
+    excitation: np.ndarray
+    lost: int
+
+
+@dataclass
+class SessionState:
+    """What the session learnt, for the report."""
+
+    backup: dict = field(default_factory=dict)
+    messages: list[str] = field(default_factory=list)
+    captures: dict[str, _Capture] = field(default_factory=dict)
+
+
+def _quantise_amplitude(amplitude: float) -> float:
+    return max(AMPLITUDE_QUANTUM, round(amplitude / AMPLITUDE_QUANTUM) * AMPLITUDE_QUANTUM)
+
+
+def _filter_to_json(spec: FilterSpec) -> dict:
+    fields = {
+        "lag1": ("fZ", "fP"),
+        "lag2": ("fZ", "fP", "DZ", "DP"),
+        "notch": ("fN", "Dz", "Dp"),
+        "lowpass1": ("fP",),
+        "lowpass2": ("fP", "DP"),
+    }[spec.type]
+    return {"type": spec.type, **{name: float(getattr(spec, name)) for name in fields}}
+
+
+def _filter_params(slot: int, spec: FilterSpec) -> dict[str, object]:
+    """The slot's writes, fields first and the type last: the filter switches over in one write."""
+    values: dict[str, object] = {f"filter{slot}.{name}": float(getattr(spec, name)) for name in FILTER_FIELDS}
+    values[f"filter{slot}.type"] = spec.type
+    return values
+
+
+def _complex(z: np.ndarray) -> dict:
+    return {"re": np.real(z).tolist(), "im": np.imag(z).tolist()}
+
+
+class TuningSession:
+    """One tuning session against node `client.node_id`.
+
+    Parameters
+    ----------
+    network : canopen.Network
+        Connected host network (it should receive its own frames, so that the session log holds both
+        directions).
+    client : DriveClient
+    options : TuneOptions
+    progress : Progress, optional
+    report_dir : Path, optional
+        Where the report, plots, samples and the CAN log go.
+    """
+
+    def __init__(
+        self,
+        network: canopen.Network,
+        client: DriveClient,
+        options: TuneOptions | None = None,
+        progress: Progress | None = None,
+        report_dir: Path | None = None,
+    ) -> None:
+        self.network = network
+        self.client = client
+        self.options = options or TuneOptions()
+        self.progress = progress or (lambda phase, share: None)
+        self.report_dir = Path(report_dir) if report_dir is not None else None
+        self.state = SessionState()
+        self.capture = StreamCapture(client.node_id)
+        self._session_open = False
+        self._wall_start = 0.0
+        self._tick_start = 0
+
+    # ------------------------------------------------------------------ top level
+    def run(self) -> dict:
+        """Run the whole session; return the report dictionary (also written to `report_dir`)."""
+        self._wall_start = time.monotonic()
+        self.network.notifier.add_listener(self.capture)
+        try:
+            report = self._run()
+        except BaseException as error:
+            restored = self._rollback()
+            if isinstance(
+                error, TuningError | DriveError | canopen.SdoCommunicationError | canopen.SdoAbortedError
+            ):
+                raise TuningError(f"{error}; {restored}") from error
+            if isinstance(error, KeyboardInterrupt):
+                raise TuningError(f"interrupted; {restored}") from error
+            raise
+        finally:
+            self.network.notifier.remove_listener(self.capture)
+        return report
+
+    def _run(self) -> dict:
+        c, o = self.client, self.options
+        # 1. connect
+        self.progress("connect", 0.0)
+        c.wait_for_node()
+        identity = c.check_identity()
+        c.start_heartbeat(0.05)
+        c.arm_watchdog(o.watchdog_ms)
+        c.set_operational()
+        c.open_session()
+        self._session_open = True
+        self.state.backup = c.read_all()
+        self._tick_start = c.status().tick
+        motor = c.motor_data()
+        self._write_json("params_before.json", self.state.backup)
+        self.progress("connect", 1.0)
+
+        # 2. measure the open loop
+        kp_meas = 2 * math.pi * o.measure_crossover_hz * motor.J / motor.kt
+        kp_meas = float(np.float32(kp_meas))
+        c.disable()
+        c.set_many({"velocity_loop.Tn": 0.0, "velocity_loop.Kp": kp_meas})
+        for slot in range(1, N_FILTER_SLOTS + 1):
+            c.set(f"filter{slot}.type", "off")
+        c.enable()
+        measurement, amplitude, bits = self._measure_open_loop(kp_meas, motor)
+        G = measurement.L / kp_meas  # C = Kp (integral off), F = 1 (filters off)
+        f = measurement.freq_hz
+        coherence = measurement.coherence
+
+        # 3. filter
+        self.progress("fit", 0.0)
+        H = gain_increase_effect(G, motor_only_response(motor, f))
+        lead = fit_lead(f, H, coherence)
+        choice = choose_lag_filter(lead)
+        filters: list[FilterSpec] = [choice.filter] if choice.filter is not None else []
+        self.state.messages.append(f"filter choice: {choice.order} ({choice.reason})")
+
+        def design(candidate: tuple[FilterSpec, ...] | list[FilterSpec]) -> PIDesign:
+            return design_pi(f, G, tuple(candidate), o.peaking_db, coherence)
+
+        extra = propose_hf_filter(f, G, coherence, tuple(filters), design_pi, o.peaking_db)
+        if extra is not None:
+            filters.append(extra)
+            self.state.messages.append(f"added a {extra.type} for a high-frequency resonance")
+        self.progress("fit", 1.0)
+
+        # 4. PI
+        self.progress("PI design", 0.0)
+        result = design(filters)
+        before_L, before_metrics = self._before_prediction(f, G)
+        self.progress("PI design", 1.0)
+
+        report = self._report_skeleton(
+            identity, motor, measurement, kp_meas, amplitude, bits, G, lead, choice
+        )
+        report["before"] = {"params": self.state.backup, "metrics": before_metrics.as_dict()}
+        report["curves"]["before_L"] = _complex(before_L)
+        report["curves"]["gain_increase"] = {
+            "freq_hz": f.tolist(),
+            "H": _complex(H),
+            "fit": _complex(lead.response(f)) if lead is not None else None,
+        }
+        if o.dry_run:
+            self._set_result(report, result)
+            report["outcome"] = "dry_run"
+            self.state.messages.append("dry run: nothing written; the session is aborted")
+            self._finish(commit=False)
+            return self._complete(report)
+
+        # 5. write, 6. verify (with back-off)
+        for attempt in range(3):
+            self._write_result(f, G, result)
+            verified, step = self._verify(result, amplitude, kp_meas, bits)
+            self._set_result(report, result, verified, step)
+            excess = verified.peaking_db - o.peaking_db
+            unstable = not (verified.gain_margin_db > 0 and verified.phase_margin_deg > 0)
+            if excess <= 0.5 and not unstable:
+                break
+            self.state.messages.append(
+                f"verification {attempt + 1}: peaking {verified.peaking_db:.2f} dB"
+                + (" and the loop looks unstable" if unstable else "")
+                + "; backing off Kp by 1 dB"
+            )
+            kp = result.Kp * 10 ** (-1 / 20)
+            L, metrics = predict(f, G, kp, result.Tn, result.filters)
+            result = PIDesign(kp, result.Tn, result.filters, L, metrics, result.kp_only)
+        else:
+            raise TuningError(
+                f"the verified loop keeps exceeding the peaking target ({verified.peaking_db:.2f} dB > "
+                f"{o.peaking_db + 0.5:.2f} dB) after backing off"
+            )
+        report["outcome"] = "tuned"
+        self._finish(commit=True)
+        if o.save:
+            c.save()
+            self.state.messages.append("parameters stored in the drive (0x1010)")
+        report["after_params"] = c.read_all()
+        self._write_json("params_after.json", report["after_params"])
+        return self._complete(report)
+
+    # ------------------------------------------------------------------ measurement
+    def _excitation_spec(self, amplitude: float, bits: int) -> ExcitationSpec:
+        return ExcitationSpec(kind="prbs", amplitude=amplitude, prbs_bits=bits, prbs_divider=1)
+
+    def _capture(self, name: str, amplitude: float, bits: int, periods: int) -> _Capture:
+        """Run `periods` + 1 PRBS periods at the velocity command and capture the stream."""
+        c, o = self.client, self.options
+        spec = self._excitation_spec(amplitude, bits)
+        n = (1 << bits) - 1
+        c.set_many(
+            {
+                "excitation.kind": "prbs",
+                "excitation.injection": "velocity",
+                "excitation.prbs_bits": bits,
+                "excitation.prbs_divider": 1,
+                "excitation.amplitude": amplitude,
+                "excitation.velocity_offset": o.velocity_offset,
+                "excitation.max_duration_s": (periods + 3) * n * TS_V + 5.0,
+            }
+        )
+        if c.get("excitation.amplitude") != amplitude:
+            raise TuningError(f"the drive holds a different excitation amplitude than written ({amplitude})")
+        self.capture.start()
+        c.configure_stream(True)
+        stream_start = int(c.node.sdo["stream"]["start_tick"].raw)
+        self.capture.anchor(stream_start)
+        start_tick = c.start_excitation()
+        end_tick = start_tick + (periods + 1) * n
+        deadline_s = (end_tick - stream_start) * TS_V * 20 + 10.0  # generous: a real drive runs in real time
+        done = self.capture.wait_for_tick(end_tick, deadline_s)
+        running = c.excitation_running()
+        reason = c.excitation_end_reason() if not running else "none"
+        c.stop_excitation()
+        c.configure_stream(False)
+        frames = self.capture.stop()
+        status = c.status()
+        if status.state == "fault":
+            raise TuningError(f"the drive faulted during the measurement: {', '.join(status.faults)}")
+        if not done:
+            raise TuningError(f"timeout: the stream did not reach tick {end_tick} within {deadline_s:.0f} s")
+        if reason not in ("none",):
+            raise _ExcitationEnded(reason)
+        decoded = decode_capture(frames, stream_start)
+        keep = (decoded.tick >= start_tick) & (decoded.tick < end_tick)
+        tick = decoded.tick[keep]
+        expected = end_tick - start_tick
+        lost = expected - int(tick.size)
+        if lost > o.max_lost_share * expected:
+            raise TuningError(
+                f"lost samples: {lost} of {expected} ({100 * lost / expected:.1f} %, more than "
+                f"{100 * o.max_lost_share:.0f} %)"
+            )
+        excitation = regenerate_excitation(spec, tick, start_tick)
+        capture = _Capture(tick, decoded.a[keep], decoded.b[keep], excitation, lost)
+        self.state.captures[name] = capture
+        self._start_tick = start_tick
+        return capture
+
+    def _estimate(self, capture: _Capture, bits: int) -> LoopMeasurement:
+        n = (1 << bits) - 1
+        bins = excited_bins(self._excitation_spec(1.0, bits))
+        return estimate_loop(
+            capture.tick, capture.e, capture.v, capture.excitation, n, bins, self._start_tick
+        )
+
+    def _measure_open_loop(self, kp: float, motor) -> tuple[LoopMeasurement, float, int]:
+        """Auto-range the amplitude from small upward, then the final measurement."""
+        c, o = self.client, self.options
+        v_limit = float(c.get("limits.velocity"))
+        i_limit = float(c.get("limits.current"))
+        amplitude = _quantise_amplitude(max(0.5, 0.002 * v_limit))
+        bits = o.prbs_bits
+        for trial in range(8):
+            self.progress("measure", trial / 10)
+            try:
+                capture = self._capture("ranging", amplitude, bits, periods=2)
+            except _ExcitationEnded as ended:
+                amplitude = _quantise_amplitude(amplitude / 2)
+                self.state.messages.append(
+                    f"excitation ended ({ended.reason}); amplitude lowered to {amplitude}"
+                )
+                break
+            measurement = self._estimate(capture, bits)
+            band = (measurement.freq_hz >= 10) & (measurement.freq_hz <= 1000)
+            coherence = float(np.median(measurement.coherence[band]))
+            current_peak = kp * float(np.max(np.abs(capture.e)))  # P only, no filters: i_cmd = Kp e
+            velocity_peak = float(np.max(np.abs(capture.v - o.velocity_offset)))
+            self.state.messages.append(
+                f"ranging: amplitude {amplitude:g} rad/s, median coherence {coherence:.3f}, "
+                f"current peak {current_peak:.2f} A, velocity peak {velocity_peak:.1f} rad/s"
+            )
+            grow = amplitude * 2
+            too_big = (
+                kp * grow * 2 > o.current_share * i_limit
+                or current_peak * 2 > o.current_share * i_limit
+                or grow + abs(o.velocity_offset) > 0.5 * v_limit
+            )
+            if coherence >= 0.98 or too_big:
+                break
+            amplitude = _quantise_amplitude(grow)
+        # resolution: about a tenth of the lowest resonance
+        self.progress("measure", 0.8)
+        capture = self._capture("open_loop", amplitude, bits, periods=o.periods)
+        measurement = self._estimate(capture, bits)
+        self.progress("measure", 1.0)
+        return measurement, amplitude, bits
+
+    def _before_prediction(self, f: np.ndarray, G: np.ndarray):
+        backup = self.state.backup
+        filters = []
+        for slot in range(1, N_FILTER_SLOTS + 1):
+            if backup.get(f"filter{slot}.type", "off") != "off":
+                filters.append(
+                    FilterSpec().with_changes(
+                        type=backup[f"filter{slot}.type"],
+                        **{name: float(backup[f"filter{slot}.{name}"]) for name in FILTER_FIELDS},
+                    )
+                )
+        return predict(
+            f, G, float(backup["velocity_loop.Kp"]), float(backup["velocity_loop.Tn"]), tuple(filters)
+        )
+
+    # ------------------------------------------------------------------ writing and verification
+    def _write_result(self, f: np.ndarray, G: np.ndarray, result: PIDesign) -> None:
+        """Filters first (at the small measuring Kp), then Kp, then Tn; each intermediate state is
+        predicted on the measured G and must be stable, else the write is refused."""
+        c = self.client
+        kp_now = float(c.get("velocity_loop.Kp"))
+        steps: list[tuple[str, dict, float, float, tuple]] = []
+        installed: list[FilterSpec] = []
+        for slot in range(1, N_FILTER_SLOTS + 1):
+            spec = result.filters[slot - 1] if slot <= len(result.filters) else FilterSpec()
+            if spec.type != "off":
+                installed.append(spec)
+            steps.append((f"filter{slot}", _filter_params(slot, spec), kp_now, 0.0, tuple(installed)))
+        steps.append(("Kp", {"velocity_loop.Kp": result.Kp}, result.Kp, 0.0, result.filters))
+        steps.append(("Tn", {"velocity_loop.Tn": result.Tn}, result.Kp, result.Tn, result.filters))
+        for name, _, kp, tn, filters in steps:
+            _, metrics = predict(f, G, kp, tn, filters)
+            if not (metrics.gain_margin_db > 0 and metrics.phase_margin_deg > 0):
+                raise TuningError(f"writing {name} would pass through a loop predicted unstable: {metrics}")
+        for i, (_, values, *_) in enumerate(steps):
+            self.progress("write", i / len(steps))
+            c.set_many(values)
+        self.progress("write", 1.0)
+
+    def _verify(self, result: PIDesign, amplitude: float, kp_meas: float, bits: int):
+        """Measure the new loop and a small velocity step."""
+        self.progress("verify", 0.0)
+        amplitude_v = _quantise_amplitude(amplitude * min(1.0, max(0.1, kp_meas / result.Kp)))
+        capture = self._capture("verify", amplitude_v, bits, periods=self.options.periods)
+        measurement = self._estimate(capture, bits)
+        metrics = loop_metrics(measurement.freq_hz, measurement.L)
+        self._verified_measurement = measurement
+        self.progress("verify", 0.7)
+        step = self._step()
+        self.progress("verify", 1.0)
+        return metrics, step
+
+    def _step(self) -> dict:
+        c, o = self.client, self.options
+        size = o.step_size_rad_s
+        c.set("excitation.kind", "off")
+        self.capture.start()
+        c.configure_stream(True)
+        stream_start = int(c.node.sdo["stream"]["start_tick"].raw)
+        self.capture.anchor(stream_start)
+        step_tick = int(c.status().tick)
+        c.set_velocity(size)
+        settle_ticks = round(0.5 / TS_V)
+        self.capture.wait_for_tick(step_tick + settle_ticks, 20.0)
+        c.set_velocity(0.0)
+        c.configure_stream(False)
+        frames = self.capture.stop()
+        decoded = decode_capture(frames, stream_start)
+        # the step takes effect at the first tick whose command is the new value: find it from e + v = r
+        r = decoded.a + decoded.b
+        moved = np.flatnonzero(np.abs(r - size) < 0.02 * size)
+        start = int(moved[0]) if moved.size else 0
+        window = slice(start, start + settle_ticks)
+        t = (decoded.tick[window] - decoded.tick[start]) * TS_V
+        metrics = step_metrics(t, decoded.b[window], size)
+        wait_until(lambda: abs(float(c.node.sdo[0x606C].raw)) < 50, 2.0)
+        return {
+            "metrics": metrics.as_dict(),
+            "curve": {"t_s": t.tolist(), "v": decoded.b[window].tolist(), "r": r[window].tolist()},
+        }
+
+    # ------------------------------------------------------------------ ending
+    def _finish(self, commit: bool) -> None:
+        c = self.client
+        c.stop_excitation()
+        c.configure_stream(False)
+        c.set_velocity(0.0)
+        c.disable()
+        if commit:
+            c.commit_session()
+        else:
+            c.abort_session()
+        self._session_open = False
+        c.disarm_watchdog()
+        c.stop_heartbeat()
+
+    def _rollback(self) -> str:
+        """Restore the backup, leave the drive disabled and not exciting; say what was done."""
+        c = self.client
+        done = []
+        for action in (c.stop_excitation, lambda: c.configure_stream(False), c.disable):
+            with contextlib.suppress(Exception):  # keep going: the next steps matter more
+                action()
+        if self._session_open:
+            with contextlib.suppress(Exception):
+                c.abort_session()
+                done.append("the drive restored its session snapshot")
+                self._session_open = False
+        if self.state.backup:
+            try:
+                now = c.read_all()
+                differing = {
+                    name: value
+                    for name, value in self.state.backup.items()
+                    if not _same_value(now.get(name), value)
+                }
+                if differing:
+                    c.set_many(differing)
+                    done.append(f"{len(differing)} parameters written back")
+                done.append("the original parameters are in place")
+            except Exception as error:  # noqa: BLE001
+                done.append(
+                    f"could not confirm the original parameters ({error}); the drive's watchdog restores them"
+                )
+        with contextlib.suppress(Exception):
+            c.disarm_watchdog()
+        c.stop_heartbeat()
+        done.append("drive disabled, excitation off")
+        return "; ".join(done)
+
+    # ------------------------------------------------------------------ report
+    def _report_skeleton(self, identity, motor, measurement, kp, amplitude, bits, G, lead, choice) -> dict:
+        captured = self.state.captures["open_loop"]
+        return {
+            "schema": REPORT_SCHEMA,
+            "node_id": self.client.node_id,
+            "plant": self.options.plant_name,
+            "identity": identity,
+            "target": {"peaking_db": self.options.peaking_db},
+            "measurement": {
+                "kp": kp,
+                "excitation": {
+                    "kind": "prbs",
+                    "amplitude": amplitude,
+                    "prbs_bits": bits,
+                    "prbs_divider": 1,
+                    "injection": "velocity",
+                    "velocity_offset": self.options.velocity_offset,
+                },
+                "samples": int(captured.tick.size),
+                "lost_samples": int(captured.lost),
+                "duration_s": float((captured.tick.size + captured.lost) * TS_V),
+                "periods_used": measurement.periods_used,
+                "freq_hz": measurement.freq_hz.tolist(),
+                "L": _complex(measurement.L),
+                "coherence": measurement.coherence.tolist(),
+            },
+            "plant_frf": {"freq_hz": measurement.freq_hz.tolist(), "G": _complex(G)},
+            "fit": {
+                "lead": None
+                if lead is None
+                else {
+                    "fZ": lead.fZ,
+                    "fP": lead.fP,
+                    "DZ": lead.DZ,
+                    "DP": lead.DP,
+                    "dc_gain_db": lead.dc_gain_db,
+                },
+                "order": choice.order,
+                "residual_db": None if lead is None else lead.residual_db,
+            },
+            "curves": {"freq_hz": measurement.freq_hz.tolist()},
+            "motor": motor.__dict__,
+        }
+
+    def _set_result(self, report: dict, result: PIDesign, verified=None, step=None) -> None:
+        report["result"] = {
+            "Kp": result.Kp,
+            "Tn": result.Tn,
+            "filters": [_filter_to_json(s) for s in result.filters],
+        }
+        report["predicted"] = result.predicted.as_dict()
+        report["curves"]["predicted_L"] = _complex(result.L)
+        report["curves"]["predicted_T"] = _complex(result.L / (1 + result.L))
+        if verified is not None:
+            measurement = self._verified_measurement
+            report["verified"] = {**verified.as_dict(), "step": step["metrics"]}
+            report["curves"]["verified_L"] = _complex(measurement.L)
+            report["curves"]["verified_T"] = _complex(measurement.T)
+            report["curves"]["verified_freq_hz"] = measurement.freq_hz.tolist()
+            report["curves"]["step"] = step["curve"]
+        else:
+            report["verified"] = None
+
+    def _complete(self, report: dict) -> dict:
+        report.setdefault("after_params", self.state.backup if report.get("outcome") == "dry_run" else None)
+        report["messages"] = self.state.messages
+        report["timing"] = {
+            "wall_s": time.monotonic() - self._wall_start,
+            "drive_time_s": (self.client.status().tick - self._tick_start) * TS_V,
+        }
+        if self.report_dir is not None:
+            from .report import write_report
+
+            self.report_dir.mkdir(parents=True, exist_ok=True)
+            np.savez_compressed(
+                self.report_dir / "samples.npz",
+                **{
+                    f"{name}_{key}": getattr(cap, key)
+                    for name, cap in self.state.captures.items()
+                    for key in ("tick", "e", "v", "excitation")
+                },
+            )
+            write_report(report, self.report_dir)
+        return report
+
+    def _write_json(self, name: str, content: dict) -> None:
+        if self.report_dir is not None:
+            self.report_dir.mkdir(parents=True, exist_ok=True)
+            (self.report_dir / name).write_text(json.dumps(content, indent=2) + "\n")
+
+
+class _ExcitationEnded(RuntimeError):
+    def __init__(self, reason: str) -> None:
+        super().__init__(f"the excitation ended early ({reason})")
+        self.reason = reason
+
+
+def _same_value(a: object, b: object) -> bool:
+    if isinstance(a, float) or isinstance(b, float):
+        try:
+            return math.isclose(float(a), float(b), rel_tol=1e-6, abs_tol=1e-12)
+        except (TypeError, ValueError):
+            return False
+    return a == b
