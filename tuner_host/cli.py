@@ -48,22 +48,6 @@ def open_network(interface: str, channel: str, bitrate: float | None = None) -> 
         network.disconnect()
 
 
-@contextlib.contextmanager
-def session_log(network: canopen.Network, report_dir: Path | None) -> Iterator[None]:
-    """The session's CAN traffic as a candump -L log (python-can's writer for .log files)."""
-    if report_dir is None:
-        yield
-        return
-    report_dir.mkdir(parents=True, exist_ok=True)
-    logger = can.Logger(str(report_dir / "session.log"))
-    network.notifier.add_listener(logger)
-    try:
-        yield
-    finally:
-        network.notifier.remove_listener(logger)
-        logger.stop()
-
-
 class _PhaseProgress:
     """One rich progress bar per phase."""
 
@@ -92,12 +76,9 @@ def run_session(
 ) -> dict:
     client = DriveClient(network, node_id, host_node_id=HOST_NODE_ID)
     try:
-        with (
-            session_log(network, report_dir),
-            Progress(
-                TextColumn("{task.description:<10}"), BarColumn(), TimeElapsedColumn(), console=console
-            ) as progress,
-        ):
+        with Progress(
+            TextColumn("{task.description:<10}"), BarColumn(), TimeElapsedColumn(), console=console
+        ) as progress:
             session = TuningSession(network, client, options, _PhaseProgress(progress), report_dir)
             return session.run()
     finally:

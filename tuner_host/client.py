@@ -9,6 +9,7 @@ of the load.
 
 from __future__ import annotations
 
+import contextlib
 import re
 import threading
 import time
@@ -16,6 +17,7 @@ from collections.abc import Mapping
 from dataclasses import dataclass
 from pathlib import Path
 
+import can
 import canopen
 from canopen.objectdictionary import ODRecord
 
@@ -113,13 +115,30 @@ class DriveClient:
 
     # ------------------------------------------------------------------ host heartbeat and watchdog
     def start_heartbeat(self, period_s: float = 0.05) -> None:
-        """Send the host's heartbeat (operational) every `period_s`."""
+        """Send the host's heartbeat (operational) every `period_s`, from a thread of this process.
+
+        Not with the bus's cyclic transmission: an adapter's hardware cyclic task, or a network
+        hub's, keeps sending after the host process died, and the drive's watchdog would never see
+        the host go silent.
+        """
         self.stop_heartbeat()
-        self._heartbeat_task = self.network.send_periodic(0x700 + self.host_node_id, [5], period_s)
+        stop = threading.Event()
+
+        def beat() -> None:
+            while not stop.wait(period_s):
+                # a full queue or a closing bus: the next beat tries again
+                with contextlib.suppress(can.CanError, RuntimeError):
+                    self.network.send_message(0x700 + self.host_node_id, [5])
+
+        thread = threading.Thread(target=beat, name="host-heartbeat", daemon=True)
+        thread.start()
+        self._heartbeat_task = (stop, thread)
 
     def stop_heartbeat(self) -> None:
         if self._heartbeat_task is not None:
-            self._heartbeat_task.stop()
+            stop, thread = self._heartbeat_task
+            stop.set()
+            thread.join(1.0)
             self._heartbeat_task = None
 
     def arm_watchdog(self, timeout_ms: int) -> None:

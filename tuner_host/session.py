@@ -28,6 +28,7 @@ from collections.abc import Callable
 from dataclasses import dataclass, field
 from pathlib import Path
 
+import can
 import canopen
 import numpy as np
 
@@ -45,9 +46,10 @@ from .pi_design import PIDesign, design_pi, predict
 
 REPORT_SCHEMA = "servo-tune.report/1"
 N_FILTER_SLOTS = 4
-AMPLITUDE_QUANTUM = (
-    1.0 / 64.0
-)  # excitation amplitudes exactly representable in REAL32, so host and drive agree
+# excitation amplitudes exactly representable in REAL32, so host and drive agree
+AMPLITUDE_QUANTUM = 1.0 / 64.0
+START_AMPLITUDE_QUANTA = 20  # first ranging amplitude, in quanta of the velocity estimate
+MIN_AMPLITUDE_QUANTA = 400  # the measurement amplitude floor, in quanta of the velocity estimate
 
 
 class TuningError(RuntimeError):
@@ -177,12 +179,19 @@ class TuningSession:
         self._session_open = False
         self._wall_start = 0.0
         self._tick_start = 0
+        self._drive_ticks_used = 0
 
     # ------------------------------------------------------------------ top level
     def run(self) -> dict:
         """Run the whole session; return the report dictionary (also written to `report_dir`)."""
         self._wall_start = time.monotonic()
         self.network.notifier.add_listener(self.capture)
+        log = None
+        if self.report_dir is not None:
+            # the session's CAN traffic as a candump -L log (python-can's writer for .log files)
+            self.report_dir.mkdir(parents=True, exist_ok=True)
+            log = can.Logger(str(self.report_dir / "session.log"))
+            self.network.notifier.add_listener(log)
         try:
             report = self._run()
         except BaseException as error:
@@ -196,6 +205,9 @@ class TuningSession:
             raise
         finally:
             self.network.notifier.remove_listener(self.capture)
+            if log is not None:
+                self.network.notifier.remove_listener(log)
+                log.stop()
         return report
 
     def _run(self) -> dict:
@@ -220,6 +232,7 @@ class TuningSession:
         kp_meas = float(np.float32(kp_meas))
         c.disable()
         c.set_many({"velocity_loop.Tn": 0.0, "velocity_loop.Kp": kp_meas})
+        kp_meas = float(c.get("velocity_loop.Kp"))  # the drive's REAL32 value: G = L / Kp exactly
         for slot in range(1, N_FILTER_SLOTS + 1):
             c.set(f"filter{slot}.type", "off")
         c.enable()
@@ -274,7 +287,7 @@ class TuningSession:
             verified, step = self._verify(result, amplitude, kp_meas, bits)
             self._set_result(report, result, verified, step)
             excess = verified.peaking_db - o.peaking_db
-            unstable = not (verified.gain_margin_db > 0 and verified.phase_margin_deg > 0)
+            unstable = not _looks_stable(self._verified_measurement.L, verified)
             if excess <= 0.5 and not unstable:
                 break
             self.state.messages.append(
@@ -342,6 +355,7 @@ class TuningSession:
         if reason not in ("none",):
             raise _ExcitationEnded(reason)
         decoded = decode_capture(frames, stream_start)
+        self._drive_ticks_used += end_tick - stream_start
         keep = (decoded.tick >= start_tick) & (decoded.tick < end_tick)
         tick = decoded.tick[keep]
         expected = end_tick - start_tick
@@ -369,19 +383,24 @@ class TuningSession:
         c, o = self.client, self.options
         v_limit = float(c.get("limits.velocity"))
         i_limit = float(c.get("limits.current"))
-        amplitude = _quantise_amplitude(max(0.5, 0.002 * v_limit))
+        # With a periodic excitation the encoder's quantisation error is periodic too, so the coherence
+        # cannot see it: the amplitude also has to reach a floor of many velocity quanta.
+        quantum = 2 * math.pi / motor.encoder_counts / TS_V
+        floor = _quantise_amplitude(MIN_AMPLITUDE_QUANTA * quantum)
+        amplitude = _quantise_amplitude(max(0.5, START_AMPLITUDE_QUANTA * quantum))
         bits = o.prbs_bits
+        ranging_bits = max(8, bits - 1)
         for trial in range(8):
             self.progress("measure", trial / 10)
             try:
-                capture = self._capture("ranging", amplitude, bits, periods=2)
+                capture = self._capture("ranging", amplitude, ranging_bits, periods=2)
             except _ExcitationEnded as ended:
                 amplitude = _quantise_amplitude(amplitude / 2)
                 self.state.messages.append(
                     f"excitation ended ({ended.reason}); amplitude lowered to {amplitude}"
                 )
                 break
-            measurement = self._estimate(capture, bits)
+            measurement = self._estimate(capture, ranging_bits)
             band = (measurement.freq_hz >= 10) & (measurement.freq_hz <= 1000)
             coherence = float(np.median(measurement.coherence[band]))
             current_peak = kp * float(np.max(np.abs(capture.e)))  # P only, no filters: i_cmd = Kp e
@@ -390,15 +409,15 @@ class TuningSession:
                 f"ranging: amplitude {amplitude:g} rad/s, median coherence {coherence:.3f}, "
                 f"current peak {current_peak:.2f} A, velocity peak {velocity_peak:.1f} rad/s"
             )
-            grow = amplitude * 2
-            too_big = (
-                kp * grow * 2 > o.current_share * i_limit
-                or current_peak * 2 > o.current_share * i_limit
-                or grow + abs(o.velocity_offset) > 0.5 * v_limit
+            good = coherence >= 0.98 and amplitude >= floor
+            grow = 4.0 if coherence >= 0.98 else 2.0
+            headroom = min(
+                o.current_share * i_limit / max(current_peak, 1e-9),
+                0.5 * v_limit / max(velocity_peak + abs(o.velocity_offset), 1e-9),
             )
-            if coherence >= 0.98 or too_big:
+            if good or headroom < 1.25:
                 break
-            amplitude = _quantise_amplitude(grow)
+            amplitude = _quantise_amplitude(amplitude * min(grow, headroom / 1.2))
         # resolution: about a tenth of the lowest resonance
         self.progress("measure", 0.8)
         capture = self._capture("open_loop", amplitude, bits, periods=o.periods)
@@ -437,8 +456,8 @@ class TuningSession:
         steps.append(("Kp", {"velocity_loop.Kp": result.Kp}, result.Kp, 0.0, result.filters))
         steps.append(("Tn", {"velocity_loop.Tn": result.Tn}, result.Kp, result.Tn, result.filters))
         for name, _, kp, tn, filters in steps:
-            _, metrics = predict(f, G, kp, tn, filters)
-            if not (metrics.gain_margin_db > 0 and metrics.phase_margin_deg > 0):
+            L, metrics = predict(f, G, kp, tn, filters)
+            if not _looks_stable(L, metrics):
                 raise TuningError(f"writing {name} would pass through a loop predicted unstable: {metrics}")
         for i, (_, values, *_) in enumerate(steps):
             self.progress("write", i / len(steps))
@@ -448,7 +467,11 @@ class TuningSession:
     def _verify(self, result: PIDesign, amplitude: float, kp_meas: float, bits: int):
         """Measure the new loop and a small velocity step."""
         self.progress("verify", 0.0)
-        amplitude_v = _quantise_amplitude(amplitude * min(1.0, max(0.1, kp_meas / result.Kp)))
+        # the same amplitude, unless the higher gain would draw more than the current share from it
+        i_limit = float(self.client.get("limits.current"))
+        amplitude_v = _quantise_amplitude(
+            min(amplitude, self.options.current_share * i_limit / (2 * result.Kp))
+        )
         capture = self._capture("verify", amplitude_v, bits, periods=self.options.periods)
         measurement = self._estimate(capture, bits)
         metrics = loop_metrics(measurement.freq_hz, measurement.L)
@@ -474,11 +497,16 @@ class TuningSession:
         c.configure_stream(False)
         frames = self.capture.stop()
         decoded = decode_capture(frames, stream_start)
+        self._drive_ticks_used += int(decoded.tick[-1] - decoded.tick[0]) + 1
         # the step takes effect at the first tick whose command is the new value: find it from e + v = r
         r = decoded.a + decoded.b
-        moved = np.flatnonzero(np.abs(r - size) < 0.02 * size)
+        at_step = np.abs(r - size) < 0.02 * size
+        moved = np.flatnonzero(at_step)
         start = int(moved[0]) if moved.size else 0
-        window = slice(start, start + settle_ticks)
+        # up to the command's return to zero (a fast drive may run past the settle time meanwhile)
+        back = np.flatnonzero(~at_step[start:])
+        stop = start + (int(back[0]) if back.size else at_step.size - start)
+        window = slice(start, min(stop, start + settle_ticks))
         t = (decoded.tick[window] - decoded.tick[start]) * TS_V
         metrics = step_metrics(t, decoded.b[window], size)
         wait_until(lambda: abs(float(c.node.sdo[0x606C].raw)) < 50, 2.0)
@@ -603,9 +631,12 @@ class TuningSession:
     def _complete(self, report: dict) -> dict:
         report.setdefault("after_params", self.state.backup if report.get("outcome") == "dry_run" else None)
         report["messages"] = self.state.messages
+        # drive_time_s: the drive time the measurements took (excited and streamed), what the session
+        # costs on a machine in real time; a free-running emulator also runs between them
         report["timing"] = {
             "wall_s": time.monotonic() - self._wall_start,
-            "drive_time_s": (self.client.status().tick - self._tick_start) * TS_V,
+            "drive_time_s": self._drive_ticks_used * TS_V,
+            "drive_time_elapsed_s": (self.client.status().tick - self._tick_start) * TS_V,
         }
         if self.report_dir is not None:
             from .report import write_report
@@ -632,6 +663,17 @@ class _ExcitationEnded(RuntimeError):
     def __init__(self, reason: str) -> None:
         super().__init__(f"the excitation ended early ({reason})")
         self.reason = reason
+
+
+def _looks_stable(L: np.ndarray, metrics) -> bool:
+    """Positive gain and phase margins; a loop that never reaches 0 dB on the grid (a low measuring
+    gain: its crossover lies below the lowest bin, where an integrating plant has -90 deg) has no phase
+    margin to read and is stable if its gain margin is positive."""
+    if not metrics.gain_margin_db > 0:
+        return False
+    if math.isnan(metrics.phase_margin_deg):
+        return bool(np.all(np.abs(L) < 1.0))
+    return metrics.phase_margin_deg > 0
 
 
 def _same_value(a: object, b: object) -> bool:

@@ -1,0 +1,374 @@
+"""The tuning session over CAN against the emulated drive: results on several plants, and rollback."""
+
+from __future__ import annotations
+
+import dataclasses
+import json
+import os
+import signal
+import socket
+import subprocess
+import sys
+import threading
+import time
+import uuid
+from contextlib import contextmanager
+from pathlib import Path
+
+import can
+import canopen
+import numpy as np
+import pytest
+
+from drive_emulator import kernel
+from drive_emulator.emulator import DriveEmulator
+from drive_emulator.firmware import Firmware
+from drive_emulator.model import plant_response
+from drive_emulator.plant import load_plant, two_mass_parameters
+from tuner_host.capture import StreamCapture
+from tuner_host.client import DriveClient
+from tuner_host.pi_design import design_pi
+from tuner_host.report import complex_from_json
+from tuner_host.session import TuneOptions, TuningError, TuningSession
+
+ROOT = Path(__file__).resolve().parent.parent
+PLANTS = ROOT / "plants"
+
+
+@contextmanager
+def bench(plant_or_path, tmp_path: Path):
+    """A free-running emulated drive (node 1) and a connected host network on one virtual channel."""
+    channel = f"session-{uuid.uuid4().hex}"
+    drive_bus = can.Bus(interface="virtual", channel=channel, receive_own_messages=False)
+    if isinstance(plant_or_path, Path):
+        drive = DriveEmulator.from_plant_file(plant_or_path, 1, param_file=tmp_path / "params.json")
+    else:
+        drive = DriveEmulator(Firmware(plant_or_path), 1, param_file=tmp_path / "params.json")
+    network = canopen.Network()
+    drive.start(drive_bus, pacing="free")
+    network.connect(interface="virtual", channel=channel, receive_own_messages=True)
+    client = DriveClient(network, 1)
+    try:
+        yield drive, network, client
+    finally:
+        client.close()
+        network.disconnect()
+        drive.stop()
+        drive_bus.shutdown()
+
+
+def tune(plant_or_path, tmp_path: Path, **options) -> tuple[dict, Firmware]:
+    with bench(plant_or_path, tmp_path) as (drive, network, client):
+        session = TuningSession(network, client, TuneOptions(**options), report_dir=tmp_path / "report")
+        report = session.run()
+        return report, drive.firmware
+
+
+def assert_restored(firmware: Firmware, original: dict) -> None:
+    """The drive ends with its original parameters, disabled, not exciting."""
+    status = firmware.status()
+    assert status.state in ("disabled", "fault")
+    assert not status.exciting
+    now = firmware.params.as_dict(writable_only=True)
+    changed = {k: (original[k], now[k]) for k in original if now[k] != original[k]}
+    assert not changed, changed
+
+
+@pytest.fixture(scope="module")
+def montech_report(tmp_path_factory):
+    tmp = tmp_path_factory.mktemp("montech")
+    report, firmware = tune(PLANTS / "montech-belt.toml", tmp)
+    return report, firmware, tmp
+
+
+def test_measured_G_matches_the_analytic_model(montech_report):
+    """The session's G (from L = V/E over CAN) against drive-model.md's loop: within 1 dB and 5 deg
+    from 10 Hz to 1 kHz wherever the coherence is >= 0.9."""
+    report, firmware, _ = montech_report
+    f = np.array(report["plant_frf"]["freq_hz"])
+    G = complex_from_json(report["plant_frf"]["G"])
+    coherence = np.array(report["measurement"]["coherence"])
+    band = (f >= 10) & (f <= 1000) & (coherence >= 0.9)
+    assert band.sum() > 300
+    ratio = G[band] / plant_response(firmware.plant, f[band])
+    assert np.abs(20 * np.log10(np.abs(ratio))).max() < 1.0
+    assert np.abs(np.degrees(np.angle(ratio))).max() < 5.0
+
+
+def test_montech_lead_fit_finds_the_resonances(montech_report):
+    """fZ and fP of the lead fit within 5 % of the plant's f_AR and f_R (paper eqs. 1-2)."""
+    report, firmware, _ = montech_report
+    load = firmware.plant.loads[0]
+    tm = two_mass_parameters(firmware.plant.motor.J, load.J, load.c, load.d)
+    lead = report["fit"]["lead"]
+    assert lead["fZ"] == pytest.approx(tm.f_AR_hz, rel=0.05)
+    assert lead["fP"] == pytest.approx(tm.f_R_hz, rel=0.05)
+
+
+def test_montech_session_outputs(montech_report):
+    report, firmware, tmp = montech_report
+    folder = tmp / "report"
+    for name in (
+        "report.json",
+        "report.html",
+        "session.log",
+        "samples.npz",
+        "params_before.json",
+        "params_after.json",
+        "open_loop_bode.png",
+        "closed_loop_bode.png",
+        "nichols.png",
+        "coherence.png",
+        "gain_increase.png",
+        "step_response.png",
+    ):
+        assert (folder / name).exists(), name
+    written = json.loads((folder / "report.json").read_text())
+    for key in (
+        "schema",
+        "node_id",
+        "plant",
+        "target",
+        "before",
+        "measurement",
+        "plant_frf",
+        "fit",
+        "result",
+        "predicted",
+        "verified",
+        "outcome",
+        "timing",
+    ):
+        assert key in written, key
+    assert written["outcome"] == "tuned"
+    assert set(written["verified"]["step"]) == {
+        "overshoot_pct",
+        "rise_time_s",
+        "settling_time_s",
+        "final_error",
+    }
+    # the CAN log is a candump -L file that python-can reads back, with both directions in it
+    ids = {m.arbitration_id for m in can.LogReader(str(folder / "session.log"))}
+    assert {0x601, 0x581, 0x281, 0x77F, 0x701} <= ids
+    # the drive holds what the report says, and is left disabled
+    assert firmware.params.get("velocity_loop.Kp") == pytest.approx(report["result"]["Kp"], rel=1e-6)
+    assert firmware.status().state == "disabled" and not firmware.status().exciting
+
+
+@pytest.mark.parametrize("plant_name", ["rigid-motor", "two-mass-1to9", "montech-belt"])
+def test_verified_loop_keeps_the_target(plant_name, tmp_path, montech_report):
+    """Verified peaking within 0.5 dB of the target, verified bandwidth within 10 % of the predicted;
+    no filter on the rigid motor; on the compliant plants the filter beats the best PI-only tuning."""
+    if plant_name == "montech-belt":
+        report = montech_report[0]
+    else:
+        report, _ = tune(PLANTS / f"{plant_name}.toml", tmp_path)
+    target = report["target"]["peaking_db"]
+    verified, predicted = report["verified"], report["predicted"]
+    assert report["outcome"] == "tuned"
+    assert abs(verified["peaking_db"] - target) <= 0.5
+    assert verified["bandwidth_hz"] == pytest.approx(predicted["bandwidth_hz"], rel=0.10)
+    assert verified["gain_margin_db"] > 0 and verified["phase_margin_deg"] > 0
+    filters = report["result"]["filters"]
+    if plant_name == "rigid-motor":
+        assert filters == []
+        return
+    assert filters and filters[0]["type"] in ("lag1", "lag2")
+    f = np.array(report["plant_frf"]["freq_hz"])
+    G = complex_from_json(report["plant_frf"]["G"])
+    coherence = np.array(report["measurement"]["coherence"])
+    pi_only = design_pi(f, G, (), target, coherence)
+    ratio = predicted["bandwidth_hz"] / pi_only.predicted.bandwidth_hz
+    print(f"{plant_name}: bandwidth with filter / best PI-only = {ratio:.2f}")
+    assert ratio > 1.1
+
+
+def test_measured_G_with_velocity_noise(tmp_path):
+    """With noise on the velocity estimate the excitation-instrument estimate stays within bounds."""
+    plant = load_plant(PLANTS / "montech-belt.toml")
+    noisy = dataclasses.replace(plant, drive=dataclasses.replace(plant.drive, velocity_noise=0.05))
+    report, _ = tune(noisy, tmp_path, dry_run=True, periods=8)
+    f = np.array(report["plant_frf"]["freq_hz"])
+    G = complex_from_json(report["plant_frf"]["G"])
+    coherence = np.array(report["measurement"]["coherence"])
+    band = (f >= 10) & (f <= 1000) & (coherence >= 0.9)
+    assert band.sum() > 100
+    ratio = G[band] / plant_response(noisy, f[band])
+    assert np.abs(20 * np.log10(np.abs(ratio))).max() < 1.0
+    assert np.abs(np.degrees(np.angle(ratio))).max() < 5.0
+    assert report["outcome"] == "dry_run"
+
+
+# ---------------------------------------------------------------------------------------------- rollback
+def _run_with(
+    tmp_path: Path, sabotage, plant=PLANTS / "montech-belt.toml"
+) -> tuple[Exception, Firmware, dict]:
+    """Run a session while `sabotage(drive, client, session)` strikes from another thread once the
+    session's first measurement is under way; return the error, the firmware and its original values."""
+    with bench(plant, tmp_path) as (drive, network, client):
+        original = drive.firmware.params.as_dict(writable_only=True)
+        session = TuningSession(network, client, TuneOptions(), report_dir=tmp_path / "report")
+
+        def strike() -> None:
+            deadline = time.monotonic() + 30
+            while not drive.firmware.exciting and time.monotonic() < deadline:
+                time.sleep(0.001)
+            sabotage(drive, client, session)
+
+        thread = threading.Thread(target=strike, daemon=True)
+        thread.start()
+        with pytest.raises(TuningError) as error:
+            session.run()
+        thread.join(5)
+        time.sleep(0.2)
+        return error.value, drive.firmware, original
+
+
+def test_rollback_on_a_drive_fault(tmp_path):
+    error, firmware, original = _run_with(
+        tmp_path, lambda drive, client, session: drive.firmware.raise_fault(kernel.FAULT_OVERSPEED)
+    )
+    assert "fault" in str(error) and "restored" in str(error)
+    assert_restored(firmware, original)
+
+
+def test_rollback_on_a_heartbeat_gap(tmp_path):
+    """The host's heartbeat stops mid-session: the drive's watchdog disables it and restores the
+    session snapshot; the session fails and says so."""
+
+    def gap(drive, client, session):
+        client.stop_heartbeat()
+        client.start_heartbeat = lambda *a, **k: None  # it stays silent
+
+    error, firmware, original = _run_with(tmp_path, gap)
+    assert firmware.status().faults == ("host_heartbeat_lost",)
+    assert_restored(firmware, original)
+    assert "restored" in str(error) or "original" in str(error)
+
+
+def test_rollback_on_lost_samples(tmp_path, monkeypatch):
+    """The host loses 20 % of the stream frames: the measurement is refused and everything restored."""
+    rng = np.random.default_rng(1)
+    receive = StreamCapture.on_message_received
+
+    def lossy(self, msg):
+        if rng.random() > 0.2:
+            receive(self, msg)
+
+    monkeypatch.setattr(StreamCapture, "on_message_received", lossy)
+    error, firmware, original = _run_with(tmp_path, lambda *a: None)
+    assert "lost samples" in str(error)
+    assert_restored(firmware, original)
+
+
+# ---------------------------------------------------------------------------------------------- SIGKILL
+def _free_port() -> int:
+    with socket.socket() as s:
+        s.bind(("127.0.0.1", 0))
+        return s.getsockname()[1]
+
+
+def test_host_killed_mid_session_leaves_the_original_parameters(tmp_path):
+    """Three processes on a python-can-remote hub (127.0.0.1): the emulated drive, the tuner, and this
+    test as an observer. The tuner is killed with SIGKILL during its measurement: the drive's watchdog
+    restores its session snapshot and disables it."""
+    port = _free_port()
+    url = f"ws://127.0.0.1:{port}/"
+    env = {**os.environ, "PYTHONUNBUFFERED": "1"}
+    procs = []
+    try:
+        hub = subprocess.Popen(
+            [
+                sys.executable,
+                "-m",
+                "can_remote",
+                "-i",
+                "virtual",
+                "-c",
+                f"hub{port}",
+                "-H",
+                "127.0.0.1",
+                "-p",
+                str(port),
+            ],
+            stdout=subprocess.DEVNULL,
+            stderr=subprocess.DEVNULL,
+            env=env,
+        )
+        procs.append(hub)
+        time.sleep(1.5)
+        drive = subprocess.Popen(
+            [
+                sys.executable,
+                "-m",
+                "drive_emulator",
+                "run",
+                "--interface",
+                "remote",
+                "--channel",
+                url,
+                "--pacing",
+                "realtime",
+                "--param-file",
+                str(tmp_path / "p.json"),
+            ],
+            stdout=subprocess.DEVNULL,
+            stderr=subprocess.PIPE,
+            text=True,
+            env=env,
+        )
+        procs.append(drive)
+        time.sleep(3.0)
+        assert drive.poll() is None, drive.stderr.read()
+        network = canopen.Network()
+        network.connect(interface="remote", channel=url)
+        observer = DriveClient(network, 1, host_node_id=0x7E)
+        try:
+            observer.wait_for_node(5.0)
+            original = observer.read_all()
+            tuner = subprocess.Popen(
+                [sys.executable, "-m", "tuner_host", "tune", "--interface", "remote", "--channel", url],
+                stdout=subprocess.DEVNULL,
+                stderr=subprocess.DEVNULL,
+                env=env,
+            )
+            procs.append(tuner)
+            # Kill it once its measurement streams (its session is open, the measuring gains are in).
+            # The observer only listens meanwhile: two SDO clients on one server channel would mix up
+            # their transfers.
+            streaming = threading.Event()
+            network.subscribe(0x281, lambda *args: streaming.set())
+            assert streaming.wait(60.0), "the tuner never started measuring"
+            time.sleep(0.3)
+            tuner.send_signal(signal.SIGKILL)
+            tuner.wait(10)
+            assert _wait(lambda: observer.status().state == "fault", 5.0)
+            status = observer.status()
+            assert status.faults == ("host_heartbeat_lost",)
+            assert not observer.excitation_running()
+            assert not observer.session_open()
+            now = observer.read_all()
+            assert {k: v for k, v in now.items() if v != original[k]} == {}
+        finally:
+            observer.close()
+            network.disconnect()
+    finally:
+        for proc in reversed(procs):
+            if proc.poll() is None:
+                proc.send_signal(signal.SIGINT)
+                try:
+                    proc.wait(10)
+                except subprocess.TimeoutExpired:
+                    proc.kill()
+
+
+def _wait(predicate, timeout_s: float) -> bool:
+    deadline = time.monotonic() + timeout_s
+    while time.monotonic() < deadline:
+        try:
+            if predicate():
+                return True
+        except (canopen.SdoCommunicationError, canopen.SdoAbortedError):
+            pass
+        time.sleep(0.05)
+    return False
