@@ -372,3 +372,38 @@ def _wait(predicate, timeout_s: float) -> bool:
             pass
         time.sleep(0.05)
     return False
+
+
+def test_measure_reports_the_present_loop_and_changes_nothing(tmp_path):
+    """``measure``: the loop with the drive's present gains, measured against the analytic model of
+    that loop; the drive keeps its parameters and ends disabled."""
+    with bench(PLANTS / "montech-belt.toml", tmp_path) as (drive, network, client):
+        original = drive.firmware.params.as_dict(writable_only=True)
+        report = TuningSession(network, client, TuneOptions(measure_only=True)).run()
+        assert_restored(drive.firmware, original)
+        plant = drive.firmware.plant
+    from drive_emulator.model import loop_metrics, open_loop_response
+
+    f = np.geomspace(1, 1999, 4000)
+    expected = loop_metrics(
+        f, open_loop_response(plant, original["velocity_loop.Kp"], original["velocity_loop.Tn"], [], f)
+    )
+    measured = report["verified"]
+    assert report["outcome"] == "measured"
+    assert measured["bandwidth_hz"] == pytest.approx(expected.bandwidth_hz, rel=0.05)
+    assert measured["peaking_db"] == pytest.approx(expected.peaking_db, abs=0.3)
+    assert measured["phase_margin_deg"] == pytest.approx(expected.phase_margin_deg, abs=3.0)
+
+
+def test_cli_demo_json_and_errors(tmp_path, capsys):
+    from tuner_host.cli import main
+
+    assert main(["demo", "--json", "--report", str(tmp_path / "r")]) == 0
+    out = json.loads(capsys.readouterr().out)
+    assert out["outcome"] == "tuned" and out["plant"] == "montech-belt"
+    assert (tmp_path / "r" / "report.html").exists()
+    # no node on an empty bus: a clear message and a non-zero exit
+    assert main(["tune", "--interface", "virtual", "--channel", f"empty-{uuid.uuid4().hex}"]) == 3
+    assert "no node 1 on the bus" in capsys.readouterr().err
+    assert main(["tune", "--interface", "no-such-interface", "--channel", "x"]) == 2
+    assert "cannot open CAN interface 'no-such-interface'" in capsys.readouterr().err

@@ -68,6 +68,7 @@ def _options(args: argparse.Namespace, plant_name: str | None = None) -> TuneOpt
         save=getattr(args, "save", False),
         velocity_offset=args.velocity_offset,
         plant_name=plant_name,
+        measure_only=getattr(args, "measure_only", False),
     )
 
 
@@ -210,10 +211,13 @@ def build_parser() -> argparse.ArgumentParser:
     tune.add_argument("--dry-run", action="store_true", help="measure and compute, write nothing")
     tune.set_defaults(func=cmd_tune)
 
-    measure = sub.add_parser("measure", help="measure the open and closed loop only (no tuning written)")
+    measure = sub.add_parser(
+        "measure",
+        help="measure the open and closed loop with the drive's present parameters (nothing written)",
+    )
     _bus_arguments(measure)
     _tune_arguments(measure)
-    measure.set_defaults(func=cmd_tune, dry_run=True, save=False)
+    measure.set_defaults(func=cmd_tune, measure_only=True, save=False)
 
     params = sub.add_parser("params", help="read, write, dump, load, save or restore parameters")
     params.add_argument("action", choices=["get", "set", "dump", "load", "save", "restore"])

@@ -32,20 +32,31 @@ import can
 import canopen
 import numpy as np
 
-from drive_emulator.excitation import ExcitationSpec, excited_bins
+from drive_emulator.excitation import ExcitationSpec
 from drive_emulator.filters import FILTER_FIELDS, FilterSpec
-from drive_emulator.model import loop_metrics
-from drive_emulator.response import step_metrics
 from drive_emulator.timing import TS_V
 
-from .capture import StreamCapture, decode_capture
+from .capture import StreamCapture
 from .client import DriveClient, DriveError, wait_until
-from .fit import choose_lag_filter, fit_lead, gain_increase_effect, motor_only_response, propose_hf_filter
-from .frf import LoopMeasurement, estimate_loop, regenerate_excitation
-from .pi_design import PIDesign, design_pi, predict
+from .pi_design import PIDesign, predict
+from .procedure import (
+    N_FILTER_SLOTS,
+    REPORT_SCHEMA,
+    STEP_SETTLE_S,
+    Capture,
+    TuningPlan,
+    back_off,
+    build_report_skeleton,
+    capture_from_frames,
+    complex_json,
+    estimate,
+    judge_verification,
+    looks_stable,
+    plan_tuning,
+    set_report_result,
+    step_from_frames,
+)
 
-REPORT_SCHEMA = "servo-tune.report/1"
-N_FILTER_SLOTS = 4
 # excitation amplitudes exactly representable in REAL32, so host and drive agree
 AMPLITUDE_QUANTUM = 1.0 / 64.0
 START_AMPLITUDE_QUANTA = 20  # first ranging amplitude, in quanta of the velocity estimate
@@ -96,19 +107,11 @@ class TuneOptions:
     measure_crossover_hz: float = 20.0
     step_size_rad_s: float = 5.0
     plant_name: str | None = None
+    measure_only: bool = False
 
 
 Progress = Callable[[str, float], None]
 """Called with a phase name and its share done (0..1)."""
-
-
-@dataclass
-class _Capture:
-    tick: np.ndarray
-    e: np.ndarray
-    v: np.ndarray
-    excitation: np.ndarray
-    lost: int
 
 
 @dataclass
@@ -117,22 +120,11 @@ class SessionState:
 
     backup: dict = field(default_factory=dict)
     messages: list[str] = field(default_factory=list)
-    captures: dict[str, _Capture] = field(default_factory=dict)
+    captures: dict[str, Capture] = field(default_factory=dict)
 
 
 def _quantise_amplitude(amplitude: float) -> float:
     return max(AMPLITUDE_QUANTUM, round(amplitude / AMPLITUDE_QUANTUM) * AMPLITUDE_QUANTUM)
-
-
-def _filter_to_json(spec: FilterSpec) -> dict:
-    fields = {
-        "lag1": ("fZ", "fP"),
-        "lag2": ("fZ", "fP", "DZ", "DP"),
-        "notch": ("fN", "Dz", "Dp"),
-        "lowpass1": ("fP",),
-        "lowpass2": ("fP", "DP"),
-    }[spec.type]
-    return {"type": spec.type, **{name: float(getattr(spec, name)) for name in fields}}
 
 
 def _filter_params(slot: int, spec: FilterSpec) -> dict[str, object]:
@@ -140,10 +132,6 @@ def _filter_params(slot: int, spec: FilterSpec) -> dict[str, object]:
     values: dict[str, object] = {f"filter{slot}.{name}": float(getattr(spec, name)) for name in FILTER_FIELDS}
     values[f"filter{slot}.type"] = spec.type
     return values
-
-
-def _complex(z: np.ndarray) -> dict:
-    return {"re": np.real(z).tolist(), "im": np.imag(z).tolist()}
 
 
 class TuningSession:
@@ -180,6 +168,7 @@ class TuningSession:
         self._wall_start = 0.0
         self._tick_start = 0
         self._drive_ticks_used = 0
+        self._report: dict | None = None
 
     # ------------------------------------------------------------------ top level
     def run(self) -> dict:
@@ -196,6 +185,11 @@ class TuningSession:
             report = self._run()
         except BaseException as error:
             restored = self._rollback()
+            if self._report is not None:  # a report of what was measured and why it was rolled back
+                self._report["outcome"] = "rolled_back"
+                self.state.messages.append(f"rolled back: {error}; {restored}")
+                with contextlib.suppress(Exception):
+                    self._complete(self._report)
             if isinstance(
                 error, TuningError | DriveError | canopen.SdoCommunicationError | canopen.SdoAbortedError
             ):
@@ -227,9 +221,11 @@ class TuningSession:
         self._write_json("params_before.json", self.state.backup)
         self.progress("connect", 1.0)
 
+        if o.measure_only:
+            return self._measure_present(identity, motor)
+
         # 2. measure the open loop
-        kp_meas = 2 * math.pi * o.measure_crossover_hz * motor.J / motor.kt
-        kp_meas = float(np.float32(kp_meas))
+        kp_meas = float(np.float32(2 * math.pi * o.measure_crossover_hz * motor.J / motor.kt))
         c.disable()
         c.set_many({"velocity_loop.Tn": 0.0, "velocity_loop.Kp": kp_meas})
         kp_meas = float(c.get("velocity_loop.Kp"))  # the drive's REAL32 value: G = L / Kp exactly
@@ -237,43 +233,18 @@ class TuningSession:
             c.set(f"filter{slot}.type", "off")
         c.enable()
         measurement, amplitude, bits = self._measure_open_loop(kp_meas, motor)
-        G = measurement.L / kp_meas  # C = Kp (integral off), F = 1 (filters off)
-        f = measurement.freq_hz
-        coherence = measurement.coherence
 
-        # 3. filter
+        # 3. filter, 4. PI
         self.progress("fit", 0.0)
-        H = gain_increase_effect(G, motor_only_response(motor, f))
-        lead = fit_lead(f, H, coherence)
-        choice = choose_lag_filter(lead)
-        filters: list[FilterSpec] = [choice.filter] if choice.filter is not None else []
-        self.state.messages.append(f"filter choice: {choice.order} ({choice.reason})")
-
-        def design(candidate: tuple[FilterSpec, ...] | list[FilterSpec]) -> PIDesign:
-            return design_pi(f, G, tuple(candidate), o.peaking_db, coherence)
-
-        extra = propose_hf_filter(f, G, coherence, tuple(filters), design_pi, o.peaking_db)
-        if extra is not None:
-            filters.append(extra)
-            self.state.messages.append(f"added a {extra.type} for a high-frequency resonance")
+        plan = plan_tuning(measurement, kp_meas, motor, o.peaking_db, self.state.backup)
+        self.state.messages.append(f"filter choice: {plan.choice.order} ({plan.choice.reason})")
+        if plan.hf_filter is not None:
+            self.state.messages.append(f"added a {plan.hf_filter.type} for a high-frequency resonance")
         self.progress("fit", 1.0)
-
-        # 4. PI
-        self.progress("PI design", 0.0)
-        result = design(filters)
-        before_L, before_metrics = self._before_prediction(f, G)
         self.progress("PI design", 1.0)
-
-        report = self._report_skeleton(
-            identity, motor, measurement, kp_meas, amplitude, bits, G, lead, choice
-        )
-        report["before"] = {"params": self.state.backup, "metrics": before_metrics.as_dict()}
-        report["curves"]["before_L"] = _complex(before_L)
-        report["curves"]["gain_increase"] = {
-            "freq_hz": f.tolist(),
-            "H": _complex(H),
-            "fit": _complex(lead.response(f)) if lead is not None else None,
-        }
+        result = plan.result
+        report = self._report_skeleton(identity, motor, measurement, kp_meas, amplitude, bits, plan)
+        self._report = report
         if o.dry_run:
             self._set_result(report, result)
             report["outcome"] = "dry_run"
@@ -283,25 +254,19 @@ class TuningSession:
 
         # 5. write, 6. verify (with back-off)
         for attempt in range(3):
-            self._write_result(f, G, result)
-            verified, step = self._verify(result, amplitude, kp_meas, bits)
-            self._set_result(report, result, verified, step)
-            excess = verified.peaking_db - o.peaking_db
-            unstable = not _looks_stable(self._verified_measurement.L, verified)
-            if excess <= 0.5 and not unstable:
+            self._write_result(plan, result)
+            verdict, verified_measurement, step = self._verify(result, amplitude, bits)
+            self._set_result(report, result, verdict, verified_measurement, step)
+            if verdict.accepted:
                 break
             self.state.messages.append(
-                f"verification {attempt + 1}: peaking {verified.peaking_db:.2f} dB"
-                + (" and the loop looks unstable" if unstable else "")
-                + "; backing off Kp by 1 dB"
+                f"verification {attempt + 1}: {verdict.message}; backing off Kp by 1 dB"
             )
-            kp = result.Kp * 10 ** (-1 / 20)
-            L, metrics = predict(f, G, kp, result.Tn, result.filters)
-            result = PIDesign(kp, result.Tn, result.filters, L, metrics, result.kp_only)
+            result = back_off(plan, result)
         else:
             raise TuningError(
-                f"the verified loop keeps exceeding the peaking target ({verified.peaking_db:.2f} dB > "
-                f"{o.peaking_db + 0.5:.2f} dB) after backing off"
+                "the verified loop keeps exceeding the peaking target "
+                f"({verdict.metrics.peaking_db:.2f} dB > {o.peaking_db + 0.5:.2f} dB) after backing off"
             )
         report["outcome"] = "tuned"
         self._finish(commit=True)
@@ -313,11 +278,65 @@ class TuningSession:
         return self._complete(report)
 
     # ------------------------------------------------------------------ measurement
+    def _measure_present(self, identity: dict, motor) -> dict:
+        """``servo-tune measure``: the open and closed loop with the drive's present parameters."""
+        c, o = self.client, self.options
+        backup = self.state.backup
+        c.enable()
+        kp = float(backup["velocity_loop.Kp"])
+        quantum = 2 * math.pi / motor.encoder_counts / TS_V
+        i_limit = float(c.get("limits.current"))
+        amplitude = _quantise_amplitude(
+            min(2 * MIN_AMPLITUDE_QUANTA * quantum, o.current_share * i_limit / (2 * max(kp, 1e-6)))
+        )
+        self.progress("measure", 0.0)
+        capture = self._capture("present", amplitude, o.prbs_bits, periods=o.periods)
+        measurement = estimate(capture)
+        verdict = judge_verification(measurement, o.peaking_db)
+        self.progress("measure", 0.7)
+        step = self._step()
+        self.progress("measure", 1.0)
+        report = {
+            "schema": REPORT_SCHEMA,
+            "node_id": c.node_id,
+            "plant": o.plant_name,
+            "identity": identity,
+            "target": {"peaking_db": o.peaking_db},
+            "before": {"params": backup, "metrics": verdict.metrics.as_dict()},
+            "measurement": {
+                "kp": kp,
+                "excitation": {
+                    "kind": "prbs",
+                    "amplitude": amplitude,
+                    "prbs_bits": o.prbs_bits,
+                    "prbs_divider": 1,
+                },
+                "samples": int(capture.tick.size),
+                "lost_samples": int(capture.lost),
+                "duration_s": float(capture.expected * TS_V),
+                "freq_hz": measurement.freq_hz.tolist(),
+                "L": complex_json(measurement.L),
+                "T": complex_json(measurement.T),
+                "coherence": measurement.coherence.tolist(),
+            },
+            "verified": {**verdict.metrics.as_dict(), "step": step["metrics"]},
+            "curves": {
+                "freq_hz": measurement.freq_hz.tolist(),
+                "verified_L": complex_json(measurement.L),
+                "verified_T": complex_json(measurement.T),
+                "step": step["curve"],
+            },
+            "motor": motor.__dict__,
+            "outcome": "measured",
+        }
+        self._finish(commit=False)
+        return self._complete(report)
+
     def _excitation_spec(self, amplitude: float, bits: int) -> ExcitationSpec:
         return ExcitationSpec(kind="prbs", amplitude=amplitude, prbs_bits=bits, prbs_divider=1)
 
-    def _capture(self, name: str, amplitude: float, bits: int, periods: int) -> _Capture:
-        """Run `periods` + 1 PRBS periods at the velocity command and capture the stream."""
+    def _capture(self, name: str, amplitude: float, bits: int, periods: int) -> Capture:
+        """Run at least `periods` + 1 PRBS periods at the velocity command and capture the stream."""
         c, o = self.client, self.options
         spec = self._excitation_spec(amplitude, bits)
         n = (1 << bits) - 1
@@ -352,33 +371,19 @@ class TuningSession:
             raise TuningError(f"the drive faulted during the measurement: {', '.join(status.faults)}")
         if not done:
             raise TuningError(f"timeout: the stream did not reach tick {end_tick} within {deadline_s:.0f} s")
-        if reason not in ("none",):
+        if reason != "none":
             raise _ExcitationEnded(reason)
-        decoded = decode_capture(frames, stream_start)
+        capture = capture_from_frames(frames, stream_start, start_tick, spec)
         self._drive_ticks_used += end_tick - stream_start
-        keep = (decoded.tick >= start_tick) & (decoded.tick < end_tick)
-        tick = decoded.tick[keep]
-        expected = end_tick - start_tick
-        lost = expected - int(tick.size)
-        if lost > o.max_lost_share * expected:
+        if capture.lost > o.max_lost_share * capture.expected:
             raise TuningError(
-                f"lost samples: {lost} of {expected} ({100 * lost / expected:.1f} %, more than "
-                f"{100 * o.max_lost_share:.0f} %)"
+                f"lost samples: {capture.lost} of {capture.expected} "
+                f"({100 * capture.lost / capture.expected:.1f} %, more than {100 * o.max_lost_share:.0f} %)"
             )
-        excitation = regenerate_excitation(spec, tick, start_tick)
-        capture = _Capture(tick, decoded.a[keep], decoded.b[keep], excitation, lost)
         self.state.captures[name] = capture
-        self._start_tick = start_tick
         return capture
 
-    def _estimate(self, capture: _Capture, bits: int) -> LoopMeasurement:
-        n = (1 << bits) - 1
-        bins = excited_bins(self._excitation_spec(1.0, bits))
-        return estimate_loop(
-            capture.tick, capture.e, capture.v, capture.excitation, n, bins, self._start_tick
-        )
-
-    def _measure_open_loop(self, kp: float, motor) -> tuple[LoopMeasurement, float, int]:
+    def _measure_open_loop(self, kp: float, motor):
         """Auto-range the amplitude from small upward, then the final measurement."""
         c, o = self.client, self.options
         v_limit = float(c.get("limits.velocity"))
@@ -400,7 +405,7 @@ class TuningSession:
                     f"excitation ended ({ended.reason}); amplitude lowered to {amplitude}"
                 )
                 break
-            measurement = self._estimate(capture, ranging_bits)
+            measurement = estimate(capture)
             band = (measurement.freq_hz >= 10) & (measurement.freq_hz <= 1000)
             coherence = float(np.median(measurement.coherence[band]))
             current_peak = kp * float(np.max(np.abs(capture.e)))  # P only, no filters: i_cmd = Kp e
@@ -421,27 +426,12 @@ class TuningSession:
         # resolution: about a tenth of the lowest resonance
         self.progress("measure", 0.8)
         capture = self._capture("open_loop", amplitude, bits, periods=o.periods)
-        measurement = self._estimate(capture, bits)
+        measurement = estimate(capture)
         self.progress("measure", 1.0)
         return measurement, amplitude, bits
 
-    def _before_prediction(self, f: np.ndarray, G: np.ndarray):
-        backup = self.state.backup
-        filters = []
-        for slot in range(1, N_FILTER_SLOTS + 1):
-            if backup.get(f"filter{slot}.type", "off") != "off":
-                filters.append(
-                    FilterSpec().with_changes(
-                        type=backup[f"filter{slot}.type"],
-                        **{name: float(backup[f"filter{slot}.{name}"]) for name in FILTER_FIELDS},
-                    )
-                )
-        return predict(
-            f, G, float(backup["velocity_loop.Kp"]), float(backup["velocity_loop.Tn"]), tuple(filters)
-        )
-
     # ------------------------------------------------------------------ writing and verification
-    def _write_result(self, f: np.ndarray, G: np.ndarray, result: PIDesign) -> None:
+    def _write_result(self, plan: TuningPlan, result: PIDesign) -> None:
         """Filters first (at the small measuring Kp), then Kp, then Tn; each intermediate state is
         predicted on the measured G and must be stable, else the write is refused."""
         c = self.client
@@ -456,15 +446,15 @@ class TuningSession:
         steps.append(("Kp", {"velocity_loop.Kp": result.Kp}, result.Kp, 0.0, result.filters))
         steps.append(("Tn", {"velocity_loop.Tn": result.Tn}, result.Kp, result.Tn, result.filters))
         for name, _, kp, tn, filters in steps:
-            L, metrics = predict(f, G, kp, tn, filters)
-            if not _looks_stable(L, metrics):
+            L, metrics = predict(plan.freq_hz, plan.G, kp, tn, filters)
+            if not looks_stable(L, metrics):
                 raise TuningError(f"writing {name} would pass through a loop predicted unstable: {metrics}")
         for i, (_, values, *_) in enumerate(steps):
             self.progress("write", i / len(steps))
             c.set_many(values)
         self.progress("write", 1.0)
 
-    def _verify(self, result: PIDesign, amplitude: float, kp_meas: float, bits: int):
+    def _verify(self, result: PIDesign, amplitude: float, bits: int):
         """Measure the new loop and a small velocity step."""
         self.progress("verify", 0.0)
         # the same amplitude, unless the higher gain would draw more than the current share from it
@@ -473,13 +463,12 @@ class TuningSession:
             min(amplitude, self.options.current_share * i_limit / (2 * result.Kp))
         )
         capture = self._capture("verify", amplitude_v, bits, periods=self.options.periods)
-        measurement = self._estimate(capture, bits)
-        metrics = loop_metrics(measurement.freq_hz, measurement.L)
-        self._verified_measurement = measurement
+        measurement = estimate(capture)
+        verdict = judge_verification(measurement, self.options.peaking_db)
         self.progress("verify", 0.7)
         step = self._step()
         self.progress("verify", 1.0)
-        return metrics, step
+        return verdict, measurement, step
 
     def _step(self) -> dict:
         c, o = self.client, self.options
@@ -489,31 +478,15 @@ class TuningSession:
         c.configure_stream(True)
         stream_start = int(c.node.sdo["stream"]["start_tick"].raw)
         self.capture.anchor(stream_start)
-        step_tick = int(c.status().tick)
         c.set_velocity(size)
-        settle_ticks = round(0.5 / TS_V)
-        self.capture.wait_for_tick(step_tick + settle_ticks, 20.0)
+        settle_ticks = round(STEP_SETTLE_S / TS_V)
+        self.capture.wait_for_tick(stream_start + settle_ticks, 20.0)
         c.set_velocity(0.0)
         c.configure_stream(False)
-        frames = self.capture.stop()
-        decoded = decode_capture(frames, stream_start)
-        self._drive_ticks_used += int(decoded.tick[-1] - decoded.tick[0]) + 1
-        # the step takes effect at the first tick whose command is the new value: find it from e + v = r
-        r = decoded.a + decoded.b
-        at_step = np.abs(r - size) < 0.02 * size
-        moved = np.flatnonzero(at_step)
-        start = int(moved[0]) if moved.size else 0
-        # up to the command's return to zero (a fast drive may run past the settle time meanwhile)
-        back = np.flatnonzero(~at_step[start:])
-        stop = start + (int(back[0]) if back.size else at_step.size - start)
-        window = slice(start, min(stop, start + settle_ticks))
-        t = (decoded.tick[window] - decoded.tick[start]) * TS_V
-        metrics = step_metrics(t, decoded.b[window], size)
+        step = step_from_frames(self.capture.stop(), stream_start, size, settle_ticks)
+        self._drive_ticks_used += step["ticks"]
         wait_until(lambda: abs(float(c.node.sdo[0x606C].raw)) < 50, 2.0)
-        return {
-            "metrics": metrics.as_dict(),
-            "curve": {"t_s": t.tolist(), "v": decoded.b[window].tolist(), "r": r[window].tolist()},
-        }
+        return step
 
     # ------------------------------------------------------------------ ending
     def _finish(self, commit: bool) -> None:
@@ -565,68 +538,24 @@ class TuningSession:
         return "; ".join(done)
 
     # ------------------------------------------------------------------ report
-    def _report_skeleton(self, identity, motor, measurement, kp, amplitude, bits, G, lead, choice) -> dict:
+    def _report_skeleton(self, identity, motor, measurement, kp, amplitude, bits, plan: TuningPlan) -> dict:
         captured = self.state.captures["open_loop"]
-        return {
-            "schema": REPORT_SCHEMA,
-            "node_id": self.client.node_id,
-            "plant": self.options.plant_name,
-            "identity": identity,
-            "target": {"peaking_db": self.options.peaking_db},
-            "measurement": {
-                "kp": kp,
-                "excitation": {
-                    "kind": "prbs",
-                    "amplitude": amplitude,
-                    "prbs_bits": bits,
-                    "prbs_divider": 1,
-                    "injection": "velocity",
-                    "velocity_offset": self.options.velocity_offset,
-                },
-                "samples": int(captured.tick.size),
-                "lost_samples": int(captured.lost),
-                "duration_s": float((captured.tick.size + captured.lost) * TS_V),
-                "periods_used": measurement.periods_used,
-                "freq_hz": measurement.freq_hz.tolist(),
-                "L": _complex(measurement.L),
-                "coherence": measurement.coherence.tolist(),
-            },
-            "plant_frf": {"freq_hz": measurement.freq_hz.tolist(), "G": _complex(G)},
-            "fit": {
-                "lead": None
-                if lead is None
-                else {
-                    "fZ": lead.fZ,
-                    "fP": lead.fP,
-                    "DZ": lead.DZ,
-                    "DP": lead.DP,
-                    "dc_gain_db": lead.dc_gain_db,
-                },
-                "order": choice.order,
-                "residual_db": None if lead is None else lead.residual_db,
-            },
-            "curves": {"freq_hz": measurement.freq_hz.tolist()},
-            "motor": motor.__dict__,
-        }
+        return build_report_skeleton(
+            node_id=self.client.node_id,
+            plant=self.options.plant_name,
+            identity=identity,
+            peaking_db=self.options.peaking_db,
+            motor=motor,
+            backup=self.state.backup,
+            measurement=measurement,
+            capture=captured,
+            kp=kp,
+            velocity_offset=self.options.velocity_offset,
+            plan=plan,
+        )
 
-    def _set_result(self, report: dict, result: PIDesign, verified=None, step=None) -> None:
-        report["result"] = {
-            "Kp": result.Kp,
-            "Tn": result.Tn,
-            "filters": [_filter_to_json(s) for s in result.filters],
-        }
-        report["predicted"] = result.predicted.as_dict()
-        report["curves"]["predicted_L"] = _complex(result.L)
-        report["curves"]["predicted_T"] = _complex(result.L / (1 + result.L))
-        if verified is not None:
-            measurement = self._verified_measurement
-            report["verified"] = {**verified.as_dict(), "step": step["metrics"]}
-            report["curves"]["verified_L"] = _complex(measurement.L)
-            report["curves"]["verified_T"] = _complex(measurement.T)
-            report["curves"]["verified_freq_hz"] = measurement.freq_hz.tolist()
-            report["curves"]["step"] = step["curve"]
-        else:
-            report["verified"] = None
+    def _set_result(self, report: dict, result: PIDesign, verdict=None, measurement=None, step=None) -> None:
+        set_report_result(report, result, verdict, measurement, step)
 
     def _complete(self, report: dict) -> dict:
         report.setdefault("after_params", self.state.backup if report.get("outcome") == "dry_run" else None)
@@ -663,17 +592,6 @@ class _ExcitationEnded(RuntimeError):
     def __init__(self, reason: str) -> None:
         super().__init__(f"the excitation ended early ({reason})")
         self.reason = reason
-
-
-def _looks_stable(L: np.ndarray, metrics) -> bool:
-    """Positive gain and phase margins; a loop that never reaches 0 dB on the grid (a low measuring
-    gain: its crossover lies below the lowest bin, where an integrating plant has -90 deg) has no phase
-    margin to read and is stable if its gain margin is positive."""
-    if not metrics.gain_margin_db > 0:
-        return False
-    if math.isnan(metrics.phase_margin_deg):
-        return bool(np.all(np.abs(L) < 1.0))
-    return metrics.phase_margin_deg > 0
 
 
 def _same_value(a: object, b: object) -> bool:

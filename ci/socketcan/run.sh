@@ -1,0 +1,256 @@
+#!/usr/bin/env bash
+# make test-socketcan: the drive emulator and the tuner on a real SocketCAN bus (vcan0), in a QEMU VM.
+#
+# The host kernel need not have CAN: a Debian 6.1 kernel (newest linux-image-6.1.0-*-amd64 apt knows)
+# boots under QEMU's TCG with a busybox initramfs (ci/socketcan/init), creates vcan0 and chroots into
+# this machine's root, shared read-only over 9p, where ci/socketcan/guest-test.sh runs candump, the
+# emulated drive (scaled pacing) and `servo-tune tune`. Results come back through a second, writable 9p
+# share: the run folder out/socketcan/<timestamp>/ (serial console, candump log, stderr of each process,
+# the tuning report). This script then checks them; the exit status is the verdict (0 pass, 1 fail).
+#
+# Environment (all optional):
+#   SOCKETCAN_PACING        emulator pacing factor in the guest (default 0.25)
+#   SOCKETCAN_TUNE_TIMEOUT  wall-clock limit of `servo-tune tune` in the guest, s (default 420)
+#   SOCKETCAN_VM_TIMEOUT    wall-clock limit of the whole VM, s (default 540)
+#   SOCKETCAN_CACHE         kernel cache (default <project>/.cache/socketcan)
+#   SOCKETCAN_OUT           run folder (default <project>/out/socketcan/<timestamp>)
+#   SOCKETCAN_KERNEL_PKG    a specific linux-image-6.1.0-N-amd64 instead of the newest
+# Needs root for apt-get (only when a tool or the kernel is missing) and no network but the package
+# registry: the VM has no network device at all.
+set -euo pipefail
+
+HERE=$(cd "$(dirname "${BASH_SOURCE[0]}")" && pwd)
+ROOT=$(cd "$HERE/../.." && pwd)
+PACING=${SOCKETCAN_PACING:-0.25}
+TUNE_TIMEOUT=${SOCKETCAN_TUNE_TIMEOUT:-420}
+VM_TIMEOUT=${SOCKETCAN_VM_TIMEOUT:-540}
+CACHE=${SOCKETCAN_CACHE:-$ROOT/.cache/socketcan}
+OUT=${SOCKETCAN_OUT:-$ROOT/out/socketcan/$(date +%Y%m%d-%H%M%S)}
+PY=$ROOT/.venv/bin/python
+# insmod order (each after what it depends on); can-dev is not needed by vcan but loads cleanly
+MODULES="virtio_ring virtio virtio_pci_modern_dev virtio_pci_legacy_dev virtio_pci netfs fscache 9pnet
+9pnet_virtio 9p can can-raw can-dev vcan"
+STREAM_ID=281 # TPDO2 of node 1 (0x280 + 1), the velocity stream
+
+say() { echo "socketcan: $*" >&2; }
+die() {
+    say "error: $*"
+    [ -d "$OUT" ] && say "logs: $OUT"
+    exit 1
+}
+
+# ---------------------------------------------------------------------------------------- host tools
+apt_install() {
+    say "installing $*"
+    export DEBIAN_FRONTEND=noninteractive
+    apt-get install -y -qq "$@" > "$OUT/apt.log" 2>&1 \
+        || { apt-get update -qq >> "$OUT/apt.log" 2>&1 && apt-get install -y -qq "$@" >> "$OUT/apt.log" 2>&1; } \
+        || die "apt-get install $* failed (see $OUT/apt.log)"
+}
+
+installed() { dpkg-query -W -f='${Status}' "$1" 2>/dev/null | grep -q "ok installed"; }
+
+ensure_tools() {
+    local missing=()
+    command -v qemu-system-x86_64 > /dev/null || missing+=(qemu-system-x86)
+    installed busybox-static || missing+=(busybox-static)
+    command -v candump > /dev/null || missing+=(can-utils)
+    command -v cpio > /dev/null || missing+=(cpio)
+    command -v gzip > /dev/null || missing+=(gzip)
+    if [ ${#missing[@]} -gt 0 ]; then apt_install "${missing[@]}"; fi
+    [ -x "$PY" ] || die "no $PY: build the venv first (make test-socketcan depends on it)"
+}
+
+# --------------------------------------------------------------------------- kernel and its modules
+newest_kernel_package() {
+    apt-cache search --names-only '^linux-image-6\.1\.0-[0-9]+-amd64$' 2> /dev/null | awk '{print $1}' \
+        | sort -V | tail -n 1
+}
+
+# Sets KDIR: $CACHE/<package>_<version>, holding vmlinuz, modules/<name>.ko and release.
+ensure_kernel() {
+    local pkg=${SOCKETCAN_KERNEL_PKG:-} version=""
+    [ -n "$pkg" ] || pkg=$(newest_kernel_package)
+    if [ -z "$pkg" ]; then
+        apt-get update -qq > "$OUT/apt-update.log" 2>&1 || true
+        pkg=$(newest_kernel_package)
+    fi
+    if [ -n "$pkg" ]; then
+        version=$(apt-cache show --no-all-versions "$pkg" 2> /dev/null | awk '/^Version:/ {print $2; exit}')
+    fi
+    if [ -z "$pkg" ] || [ -z "$version" ]; then
+        # no package lists (offline): the newest complete cache entry
+        KDIR=$(ls -d "$CACHE"/linux-image-6.1.0-*-amd64_* 2> /dev/null | sort -V | while read -r d; do
+            [ -f "$d/.complete" ] && echo "$d"
+        done | tail -n 1)
+        [ -n "$KDIR" ] || die "apt-cache knows no linux-image-6.1.0-*-amd64 and nothing is cached in $CACHE"
+        say "apt-cache has no 6.1 kernel; using the cached $(basename "$KDIR")"
+        return
+    fi
+    KDIR=$CACHE/${pkg}_$version
+    if [ -f "$KDIR/.complete" ]; then
+        say "kernel $pkg $version (cached in $KDIR)"
+        return
+    fi
+    say "kernel $pkg $version: downloading into $KDIR"
+    local work
+    work=$(mktemp -d "$CACHE/.download.XXXXXX")
+    (cd "$work" && apt-get download -o APT::Sandbox::User=root "$pkg=$version") > "$OUT/apt-download.log" 2>&1 \
+        || { rm -rf "$work"; die "apt-get download $pkg=$version failed (see $OUT/apt-download.log)"; }
+    dpkg -x "$work"/*.deb "$work/x"
+    local release
+    release=$(ls "$work/x/lib/modules")
+    rm -rf "$KDIR"
+    mkdir -p "$KDIR/modules"
+    cp "$work/x/boot/vmlinuz-$release" "$KDIR/vmlinuz"
+    echo "$release" > "$KDIR/release"
+    local m f
+    for m in $MODULES; do
+        f=$(find "$work/x/lib/modules/$release" \( -name "$m.ko" -o -name "$m.ko.xz" -o -name "$m.ko.zst" \
+            -o -name "$m.ko.gz" \) | head -n 1)
+        [ -n "$f" ] || { rm -rf "$work"; die "$pkg has no module $m"; }
+        case $f in # busybox insmod takes plain .ko files
+            *.ko) cp "$f" "$KDIR/modules/$m.ko" ;;
+            *.xz) xz -dc "$f" > "$KDIR/modules/$m.ko" ;;
+            *.zst) zstd -dcq "$f" > "$KDIR/modules/$m.ko" ;;
+            *.gz) gzip -dc "$f" > "$KDIR/modules/$m.ko" ;;
+        esac
+    done
+    rm -rf "$work"
+    touch "$KDIR/.complete"
+}
+
+# ------------------------------------------------------------------------------------------ initramfs
+build_initramfs() {
+    local tree
+    tree=$(mktemp -d)
+    mkdir -p "$tree/bin" "$tree/lib/modules" "$tree/dev" "$tree/proc" "$tree/sys" "$tree/host"
+    cp /bin/busybox "$tree/bin/busybox"
+    cp "$HERE/init" "$tree/init"
+    chmod 755 "$tree/init" "$tree/bin/busybox"
+    cp "$KDIR"/modules/*.ko "$tree/lib/modules/"
+    for m in $MODULES; do echo "$m"; done > "$tree/modules.list"
+    (cd "$tree" && find . -print0 | cpio --null -o -H newc --quiet) | gzip -1 > "$OUT/initramfs.cpio.gz"
+    rm -rf "$tree"
+}
+
+# ------------------------------------------------------------------------------------------- the run
+mkdir -p "$OUT" "$CACHE"
+OUT=$(cd "$OUT" && pwd)
+ensure_tools
+ensure_kernel
+build_initramfs
+{
+    printf 'SC_PROJECT=%q\n' "$ROOT"
+    printf 'SC_PACING=%q\n' "$PACING"
+    printf 'SC_TUNE_TIMEOUT=%q\n' "$TUNE_TIMEOUT"
+} > "$OUT/guest.env"
+
+say "booting $(cat "$KDIR/release") under QEMU TCG (limit ${VM_TIMEOUT} s); run folder $OUT"
+t_start=$(date +%s.%N)
+set +e
+timeout -k 10 "$VM_TIMEOUT" qemu-system-x86_64 \
+    -accel tcg -cpu max -smp 2 -m 2048 \
+    -nodefaults -no-user-config -nographic -no-reboot -monitor none -nic none \
+    -serial "file:$OUT/console.log" \
+    -kernel "$KDIR/vmlinuz" -initrd "$OUT/initramfs.cpio.gz" \
+    -append "console=ttyS0 panic=-1 loglevel=4 rdinit=/init" \
+    -virtfs local,path=/,mount_tag=hostroot,security_model=none,readonly=on,multidevs=remap \
+    -virtfs "local,path=$OUT,mount_tag=results,security_model=none,multidevs=remap" \
+    < /dev/null > "$OUT/qemu.out" 2> "$OUT/qemu.err"
+qemu_rc=$?
+set -e
+t_end=$(date +%s.%N)
+vm_s=$(awk -v a="$t_start" -v b="$t_end" 'BEGIN { printf "%.1f", b - a }')
+
+# ----------------------------------------------------------------------------------------- the verdict
+failures=()
+fail() { failures+=("$*"); }
+rc_of() { if [ -f "$OUT/$1.rc" ]; then tr -d ' \n' < "$OUT/$1.rc"; else echo "missing"; fi; }
+
+[ "$qemu_rc" = 0 ] || fail "qemu exit code $qemu_rc$([ "$qemu_rc" = 124 ] && echo " (VM timeout ${VM_TIMEOUT} s)")"
+for name in guest tuner emulator candump; do
+    rc=$(rc_of "$name")
+    [ "$rc" = 0 ] || fail "$name exit code $rc"
+done
+
+report_summary=$("$PY" - "$OUT/report.json" << 'EOF' 2>&1
+import json, sys
+try:
+    report = json.load(open(sys.argv[1]))
+except (OSError, ValueError) as error:
+    print(f"FAIL report.json unreadable: {error}")
+    sys.exit()
+outcome = report.get("outcome")
+print(f"INFO outcome {outcome}")
+if outcome != "tuned":
+    print(f"FAIL outcome is {outcome!r}, not 'tuned'")
+verified = report.get("verified") or {}
+peaking = verified.get("peaking_db")
+target = (report.get("target") or {}).get("peaking_db", 1.0)
+if peaking is None:
+    print("FAIL no verified peaking in report.json")
+else:
+    print(f"INFO verified peaking {peaking:.2f} dB (target {target:g} dB)")
+    if abs(peaking - 1.0) > 0.5:
+        print(f"FAIL verified peaking {peaking:.2f} dB is not within 0.5 dB of 1 dB")
+for key in ("crossover_hz", "phase_margin_deg", "gain_margin_db", "bandwidth_hz"):
+    if isinstance(verified.get(key), (int, float)):
+        print(f"INFO verified {key} {verified[key]:.1f}")
+timing = report.get("timing") or {}
+if timing:
+    print(f"INFO tuner drive time {timing.get('drive_time_s', 0):.1f} s, wall {timing.get('wall_s', 0):.1f} s")
+for message in report.get("messages", []):
+    print(f"INFO message: {message}")
+EOF
+)
+while IFS= read -r line; do
+    case $line in
+        FAIL\ *) fail "${line#FAIL }" ;;
+    esac
+done <<< "$report_summary"
+
+frames=0 stream=0 drops=0
+if [ -f "$OUT/session.log" ]; then
+    frames=$(grep -c ' vcan0 ' "$OUT/session.log" || true)
+    stream=$(grep -c " vcan0 $STREAM_ID#" "$OUT/session.log" || true)
+    drops=$(grep -c 'DROPCOUNT' "$OUT/session.log" || true)
+fi
+[ "$stream" -gt 0 ] || fail "no stream frames (id $STREAM_ID) in session.log"
+[ "$drops" = 0 ] || fail "candump reported dropped frames: $(grep -m 3 DROPCOUNT "$OUT/session.log" | tr '\n' ';')"
+
+# ----- replay of the session log: `servo-tune replay` comes later -----------------------------------
+# TODO(replay): replay "$OUT/session.log" with `servo-tune replay` and compare it with report.json, e.g.
+#   "$ROOT/.venv/bin/servo-tune" replay "$OUT/session.log" ... > "$OUT/replay.json" 2> "$OUT/replay.err" \
+#       || fail "servo-tune replay exit code $?"
+# ----------------------------------------------------------------------------------------------------
+
+# timings from the guest's uptime stamps (console.log, guest.log)
+stamp() { sed -n "s/.*\[\([0-9.]*\) s\] $1.*/\1/p" "$2" 2> /dev/null | head -n 1; }
+boot_s=$(stamp "host root mounted" "$OUT/console.log")
+session_s=$(stamp "session done" "$OUT/guest.log")
+overruns=$(tr '\r' '\n' < "$OUT/emulator.err" 2> /dev/null | grep -o 'overruns [0-9]*' | tail -n 1 || true)
+
+echo "socketcan: ---- summary ($OUT)"
+echo "  kernel        $(cat "$KDIR/release") ($(basename "$KDIR")), QEMU TCG -smp 2 -m 2048"
+echo "  timings       VM total ${vm_s} s; guest boot to chroot ${boot_s:-?} s;" \
+    "emulator start $(cat "$OUT/emulator-start.s" 2> /dev/null || echo ?) s;" \
+    "tuner $(cat "$OUT/tuner.s" 2> /dev/null || echo ?) s; session ${session_s:-?} s (guest uptime at end)"
+echo "  exit codes    qemu $qemu_rc, guest $(rc_of guest), tuner $(rc_of tuner), emulator $(rc_of emulator)," \
+    "candump $(rc_of candump)"
+echo "  candump       $frames frames, $stream stream frames (id $STREAM_ID), $drops drop reports"
+echo "  emulator      pacing $PACING, ${overruns:-overruns ?}"
+sed -n 's/^INFO /  report        /p' <<< "$report_summary"
+if [ ${#failures[@]} -gt 0 ]; then
+    echo "socketcan: FAIL"
+    for f in "${failures[@]}"; do echo "  - $f"; done
+    for name in console.log tuner.err emulator.err guest.log; do
+        if [ -s "$OUT/$name" ]; then
+            echo "  --- last lines of $name"
+            tr '\r' '\n' < "$OUT/$name" | grep -v '^\s*$' | tail -n 8 | sed 's/^/    /'
+        fi
+    done
+    echo "socketcan: logs in $OUT"
+    exit 1
+fi
+echo "socketcan: PASS"

@@ -1,0 +1,330 @@
+"""The tuning procedure as pure functions of what came over the bus.
+
+Both the live session (``session``) and the offline replay of a captured log (``replay``) call these
+functions with the same inputs -- the stream frames of each measurement and the values read from and
+written to the drive -- so a replay computes bit for bit what the live session computed.
+"""
+
+from __future__ import annotations
+
+import math
+from dataclasses import dataclass
+
+import numpy as np
+
+from drive_emulator.excitation import ExcitationSpec, excited_bins
+from drive_emulator.filters import FILTER_FIELDS, FilterSpec
+from drive_emulator.model import LoopMetrics, loop_metrics
+from drive_emulator.response import step_metrics
+from drive_emulator.timing import TS_V
+
+from .capture import decode_capture
+from .fit import (
+    FilterChoice,
+    LeadFit,
+    MotorData,
+    choose_lag_filter,
+    fit_lead,
+    gain_increase_effect,
+    motor_only_response,
+    propose_hf_filter,
+)
+from .frf import LoopMeasurement, estimate_loop, regenerate_excitation
+from .pi_design import PIDesign, design_pi, predict
+
+N_FILTER_SLOTS = 4
+MAX_PEAKING_EXCESS_DB = 0.5  # verified peaking above the target by more than this: back off
+BACK_OFF_DB = 1.0  # Kp step of a back-off
+
+
+@dataclass(frozen=True)
+class Capture:
+    """The samples of one PRBS measurement: all whole periods the stream delivered after the excitation
+    started (the first one is later dropped as transient).
+
+    Attributes
+    ----------
+    tick, e, v, excitation : ndarray
+        Absolute tick, velocity error (rad/s), velocity (rad/s), the regenerated excitation value.
+    start_tick : int
+        Tick of the excitation's first sample.
+    period_ticks, periods : int
+        PRBS period and the number of whole periods in the window.
+    lost : int
+        Samples missing in the window (counter gaps).
+    spec : ExcitationSpec
+    """
+
+    tick: np.ndarray
+    e: np.ndarray
+    v: np.ndarray
+    excitation: np.ndarray
+    start_tick: int
+    period_ticks: int
+    periods: int
+    lost: int
+    spec: ExcitationSpec
+
+    @property
+    def expected(self) -> int:
+        return self.periods * self.period_ticks
+
+
+def capture_from_frames(
+    frames: np.ndarray, stream_start: int, start_tick: int, spec: ExcitationSpec
+) -> Capture:
+    """Decode a measurement's stream frames and cut the window of whole PRBS periods.
+
+    Parameters
+    ----------
+    frames : (n, 8) uint8
+        Every stream frame of the measurement, in arrival order.
+    stream_start : int
+        The tick of the stream's first sample (0x2120 sub 6).
+    start_tick : int
+        The excitation's start tick (0x2110 sub 4).
+    spec : ExcitationSpec
+        The excitation's settings as the drive holds them.
+    """
+    decoded = decode_capture(frames, stream_start)
+    n = (1 << spec.prbs_bits) - 1 if spec.kind == "prbs" else 0
+    if n == 0:
+        raise ValueError(f"a measurement needs a PRBS excitation (got {spec.kind!r})")
+    periods = max(0, (int(decoded.tick[-1]) + 1 - start_tick) // (n * spec.prbs_divider))
+    period_ticks = n * spec.prbs_divider
+    end_tick = start_tick + periods * period_ticks
+    keep = (decoded.tick >= start_tick) & (decoded.tick < end_tick)
+    tick = decoded.tick[keep]
+    return Capture(
+        tick=tick,
+        e=decoded.a[keep],
+        v=decoded.b[keep],
+        excitation=regenerate_excitation(spec, tick, start_tick),
+        start_tick=start_tick,
+        period_ticks=period_ticks,
+        periods=periods,
+        lost=periods * period_ticks - int(tick.size),
+        spec=spec,
+    )
+
+
+def estimate(capture: Capture) -> LoopMeasurement:
+    """L, T and coherence of a capture at the PRBS's excited bins."""
+    bins = excited_bins(capture.spec)
+    return estimate_loop(
+        capture.tick, capture.e, capture.v, capture.excitation, capture.period_ticks, bins, capture.start_tick
+    )
+
+
+def filters_from_params(params: dict) -> tuple[FilterSpec, ...]:
+    """The active filter slots in a parameter dictionary (``filterN.type`` etc.)."""
+    filters = []
+    for slot in range(1, N_FILTER_SLOTS + 1):
+        kind = params.get(f"filter{slot}.type", "off")
+        if kind != "off":
+            fields = {name: float(params[f"filter{slot}.{name}"]) for name in FILTER_FIELDS}
+            filters.append(FilterSpec().with_changes(type=kind, **fields))
+    return tuple(filters)
+
+
+@dataclass(frozen=True)
+class TuningPlan:
+    """What the measured open loop leads to (steps 3 and 4 of the paper's procedure)."""
+
+    freq_hz: np.ndarray
+    G: np.ndarray
+    coherence: np.ndarray
+    H: np.ndarray
+    lead: LeadFit | None
+    choice: FilterChoice
+    hf_filter: FilterSpec | None
+    result: PIDesign
+    before_L: np.ndarray
+    before: LoopMetrics
+
+
+def plan_tuning(
+    measurement: LoopMeasurement, kp_measure: float, motor: MotorData, peaking_db: float, backup: dict
+) -> TuningPlan:
+    """G = L / Kp (integral and filters off while measuring); the gain-increase effect and its lead
+    fit; the lag filter by the paper's rule; a notch / low pass where a high-frequency resonance
+    still limits; the PI by the peaking oval; the original tuning's prediction on the same G."""
+    f = measurement.freq_hz
+    G = measurement.L / kp_measure
+    coherence = measurement.coherence
+    H = gain_increase_effect(G, motor_only_response(motor, f))
+    lead = fit_lead(f, H, coherence)
+    choice = choose_lag_filter(lead)
+    filters: list[FilterSpec] = [choice.filter] if choice.filter is not None else []
+    hf = propose_hf_filter(f, G, coherence, tuple(filters), design_pi, peaking_db)
+    if hf is not None:
+        filters.append(hf)
+    result = design_pi(f, G, tuple(filters), peaking_db, coherence)
+    before_L, before = predict(
+        f,
+        G,
+        float(backup["velocity_loop.Kp"]),
+        float(backup["velocity_loop.Tn"]),
+        filters_from_params(backup),
+    )
+    return TuningPlan(f, G, coherence, H, lead, choice, hf, result, before_L, before)
+
+
+def looks_stable(L: np.ndarray, metrics: LoopMetrics) -> bool:
+    """Positive gain and phase margins; a loop that never reaches 0 dB on the grid (a low measuring
+    gain: its crossover lies below the lowest bin, where an integrating plant has -90 deg) has no phase
+    margin to read and is stable if its gain margin is positive."""
+    if not metrics.gain_margin_db > 0:
+        return False
+    if math.isnan(metrics.phase_margin_deg):
+        return bool(np.all(np.abs(L) < 1.0))
+    return metrics.phase_margin_deg > 0
+
+
+@dataclass(frozen=True)
+class Verdict:
+    accepted: bool
+    metrics: LoopMetrics
+    message: str
+
+
+def judge_verification(measurement: LoopMeasurement, peaking_db: float) -> Verdict:
+    """The measured loop keeps the target (within 0.5 dB) and looks stable?"""
+    metrics = loop_metrics(measurement.freq_hz, measurement.L)
+    stable = looks_stable(measurement.L, metrics)
+    accepted = stable and metrics.peaking_db - peaking_db <= MAX_PEAKING_EXCESS_DB
+    message = f"peaking {metrics.peaking_db:.2f} dB" + ("" if stable else " and the loop looks unstable")
+    return Verdict(accepted, metrics, message)
+
+
+def back_off(plan: TuningPlan, result: PIDesign) -> PIDesign:
+    """Kp lower by 1 dB, the rest kept, predicted again on the measured G."""
+    kp = result.Kp * 10 ** (-BACK_OFF_DB / 20)
+    L, metrics = predict(plan.freq_hz, plan.G, kp, result.Tn, result.filters)
+    return PIDesign(kp, result.Tn, result.filters, L, metrics, result.kp_only)
+
+
+def step_from_frames(frames: np.ndarray, stream_start: int, size: float, settle_ticks: int) -> dict:
+    """Step-response figures from the stream of a velocity step of `size` rad/s."""
+    decoded = decode_capture(frames, stream_start)
+    r = decoded.a + decoded.b  # e + v = r
+    at_step = np.abs(r - size) < 0.02 * abs(size)
+    moved = np.flatnonzero(at_step)
+    start = int(moved[0]) if moved.size else 0
+    # up to the command's return to zero (a fast drive may run past the settle time meanwhile)
+    back = np.flatnonzero(~at_step[start:])
+    stop = start + (int(back[0]) if back.size else at_step.size - start)
+    window = slice(start, min(stop, start + settle_ticks))
+    t = (decoded.tick[window] - decoded.tick[start]) * TS_V
+    metrics = step_metrics(t, decoded.b[window], size)
+    return {
+        "metrics": metrics.as_dict(),
+        "curve": {"t_s": t.tolist(), "v": decoded.b[window].tolist(), "r": r[window].tolist()},
+        "ticks": int(decoded.tick[-1] - decoded.tick[0]) + 1,
+    }
+
+
+# ---------------------------------------------------------------------------------------------- report
+REPORT_SCHEMA = "servo-tune.report/1"
+STEP_SETTLE_S = 0.5
+
+
+def complex_json(z: np.ndarray) -> dict:
+    return {"re": np.real(z).tolist(), "im": np.imag(z).tolist()}
+
+
+def filter_json(spec: FilterSpec) -> dict:
+    fields = {
+        "lag1": ("fZ", "fP"),
+        "lag2": ("fZ", "fP", "DZ", "DP"),
+        "notch": ("fN", "Dz", "Dp"),
+        "lowpass1": ("fP",),
+        "lowpass2": ("fP", "DP"),
+    }[spec.type]
+    return {"type": spec.type, **{name: float(getattr(spec, name)) for name in fields}}
+
+
+def build_report_skeleton(
+    *,
+    node_id: int,
+    plant: str | None,
+    identity: dict,
+    peaking_db: float,
+    motor: MotorData,
+    backup: dict,
+    measurement: LoopMeasurement,
+    capture: Capture,
+    kp: float,
+    velocity_offset: float,
+    plan: TuningPlan,
+) -> dict:
+    """report.json up to the result: target, before, measurement, plant FRF, fit, curves."""
+    f = measurement.freq_hz
+    lead = plan.lead
+    spec = capture.spec
+    return {
+        "schema": REPORT_SCHEMA,
+        "node_id": node_id,
+        "plant": plant,
+        "identity": identity,
+        "target": {"peaking_db": peaking_db},
+        "before": {"params": backup, "metrics": plan.before.as_dict()},
+        "measurement": {
+            "kp": kp,
+            "excitation": {
+                "kind": spec.kind,
+                "amplitude": spec.amplitude,
+                "prbs_bits": spec.prbs_bits,
+                "prbs_divider": spec.prbs_divider,
+                "injection": "velocity",
+                "velocity_offset": velocity_offset,
+            },
+            "samples": int(capture.tick.size),
+            "lost_samples": int(capture.lost),
+            "duration_s": float(capture.expected * TS_V),
+            "periods_used": measurement.periods_used,
+            "freq_hz": f.tolist(),
+            "L": complex_json(measurement.L),
+            "coherence": measurement.coherence.tolist(),
+        },
+        "plant_frf": {"freq_hz": f.tolist(), "G": complex_json(plan.G)},
+        "fit": {
+            "lead": None
+            if lead is None
+            else {"fZ": lead.fZ, "fP": lead.fP, "DZ": lead.DZ, "DP": lead.DP, "dc_gain_db": lead.dc_gain_db},
+            "order": plan.choice.order,
+            "residual_db": None if lead is None else lead.residual_db,
+        },
+        "curves": {
+            "freq_hz": f.tolist(),
+            "before_L": complex_json(plan.before_L),
+            "gain_increase": {
+                "freq_hz": f.tolist(),
+                "H": complex_json(plan.H),
+                "fit": complex_json(lead.response(f)) if lead is not None else None,
+            },
+        },
+        "motor": motor.__dict__,
+    }
+
+
+def set_report_result(
+    report: dict,
+    result: PIDesign,
+    verdict: Verdict | None = None,
+    measurement: LoopMeasurement | None = None,
+    step: dict | None = None,
+) -> None:
+    """The result, its prediction and (after a verification) what was measured."""
+    report["result"] = {"Kp": result.Kp, "Tn": result.Tn, "filters": [filter_json(s) for s in result.filters]}
+    report["predicted"] = result.predicted.as_dict()
+    report["curves"]["predicted_L"] = complex_json(result.L)
+    report["curves"]["predicted_T"] = complex_json(result.L / (1 + result.L))
+    if verdict is None or measurement is None or step is None:
+        report["verified"] = None
+        return
+    report["verified"] = {**verdict.metrics.as_dict(), "step": step["metrics"]}
+    report["curves"]["verified_L"] = complex_json(measurement.L)
+    report["curves"]["verified_T"] = complex_json(measurement.T)
+    report["curves"]["verified_freq_hz"] = measurement.freq_hz.tolist()
+    report["curves"]["step"] = step["curve"]
