@@ -151,12 +151,60 @@ def can_stream(duration_s: float) -> dict:
     }
 
 
+def tuning_session(runs: int) -> dict:
+    """The demo session on the default plant (emulator free-running in this process, virtual bus)."""
+    import tempfile
+    import uuid
+
+    import can
+    import canopen
+
+    from drive_emulator.emulator import DriveEmulator
+    from tuner_host.client import DriveClient
+    from tuner_host.session import TuneOptions, TuningSession
+
+    rows = []
+    for _ in range(runs):
+        channel = f"bench-tune-{uuid.uuid4().hex}"
+        drive_bus = can.Bus(interface="virtual", channel=channel, receive_own_messages=False)
+        with tempfile.TemporaryDirectory() as scratch:
+            drive = DriveEmulator.from_plant_file(
+                ROOT / "plants" / "montech-belt.toml", 1, Path(scratch) / "p.json"
+            )
+            network = canopen.Network()
+            try:
+                drive.start(drive_bus, pacing="free")
+                network.connect(interface="virtual", channel=channel, receive_own_messages=True)
+                client = DriveClient(network, 1)
+                report = TuningSession(network, client, TuneOptions()).run()
+                client.close()
+            finally:
+                network.disconnect()
+                drive.stop()
+                drive_bus.shutdown()
+        rows.append(report)
+    wall = [r["timing"]["wall_s"] for r in rows]
+    drive_time = [r["timing"]["drive_time_s"] for r in rows]
+    last = rows[-1]
+    return {
+        "runs": runs,
+        "wall_s_median": statistics.median(wall),
+        "drive_time_s_median": statistics.median(drive_time),
+        "lost_samples": [r["measurement"]["lost_samples"] for r in rows],
+        "outcome": [r["outcome"] for r in rows],
+        "verified": last["verified"],
+        "predicted": last["predicted"],
+        "result": last["result"],
+    }
+
+
 def main() -> int:
     parser = argparse.ArgumentParser(description=__doc__.splitlines()[0])
     parser.add_argument("--runs", type=int, default=5, help="free-running runs per case")
     parser.add_argument("--drive-s", type=float, default=10.0, help="drive time per free-running run, s")
     parser.add_argument("--realtime-s", type=float, default=60.0, help="real-time pacing duration, s")
     parser.add_argument("--can-s", type=float, default=60.0, help="real-time run with the CAN stream, s")
+    parser.add_argument("--sessions", type=int, default=3, help="tuning sessions on the default plant")
     parser.add_argument("--out", default=str(ROOT / "bench" / "results.json"))
     args = parser.parse_args()
 
@@ -168,6 +216,8 @@ def main() -> int:
     paced = realtime_pacing(args.realtime_s)
     print(f"real time with the full CAN stream for {args.can_s:g} s ...", flush=True)
     stream = can_stream(args.can_s)
+    print(f"{args.sessions} tuning sessions on the default plant ...", flush=True)
+    session = tuning_session(args.sessions)
     results = {
         "machine": {
             "python": platform.python_version(),
@@ -184,6 +234,7 @@ def main() -> int:
         },
         "realtime": paced,
         "can_stream": stream,
+        "tuning_session": session,
     }
     fr = results["free_running"]
     rows = [
@@ -223,6 +274,30 @@ def main() -> int:
             "CAN stream: bus load at 1 Mbit/s",
             f"{stream['bus_load_1mbit_worst_case'] * 100:.1f} %",
             "worst-case bit stuffing, stream frames only",
+        ),
+    ]
+    verified = session["verified"]
+    rows += [
+        (
+            "tuning session (demo): wall / drive time (median)",
+            f"{session['wall_s_median']:.1f} / {session['drive_time_s_median']:.1f} s",
+            f"{session['runs']} runs, outcomes {', '.join(session['outcome'])}; target 20 s / 15 s",
+        ),
+        (
+            "tuning session: lost samples",
+            ", ".join(str(n) for n in session["lost_samples"]),
+            "in the open-loop measurement of each run",
+        ),
+        (
+            "tuning session: verified bandwidth / peaking",
+            f"{verified['bandwidth_hz']:.1f} Hz / {verified['peaking_db']:.2f} dB",
+            "predicted {bandwidth_hz:.1f} Hz / {peaking_db:.2f} dB".format(**session["predicted"]),
+        ),
+        (
+            "tuning session: verified margins",
+            f"GM {verified['gain_margin_db']:.1f} dB, PM {verified['phase_margin_deg']:.0f} deg",
+            f"Kp {session['result']['Kp']:.4f} A/(rad/s), Tn {session['result']['Tn'] * 1e3:.1f} ms, "
+            + ", ".join(f["type"] for f in session["result"]["filters"]),
         ),
     ]
     width = max(len(r[0]) for r in rows)

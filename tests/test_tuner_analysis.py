@@ -103,7 +103,7 @@ def test_regenerated_excitation_is_what_the_drive_injected(montech_meas):
 
 def test_measured_G_matches_the_analytic_model(montech_meas, montech):
     m, meas = montech_meas
-    assert meas.periods_used == 5 and meas.periods_dropped == 0
+    assert meas.periods_used == 5 and meas.samples_filled == 0
     G_ref = plant_response(montech, meas.freq_hz)
     db, deg, sel = g_errors(meas.freq_hz, measured_G(meas), G_ref, meas.coherence)
     band = (meas.freq_hz >= 10) & (meas.freq_hz <= 1000)
@@ -138,7 +138,7 @@ def test_instrument_estimator_is_unbiased_under_velocity_noise(montech):
     assert ndb.mean() < -0.3 and abs(db.mean()) < 0.15
 
 
-def test_lost_samples_drop_their_periods(montech_meas, montech):
+def test_lost_samples_are_filled_from_their_phase(montech_meas, montech):
     m, _ = montech_meas
     n_ticks = m.signals.tick.size
     rng = np.random.default_rng(7)
@@ -148,9 +148,18 @@ def test_lost_samples_drop_their_periods(montech_meas, montech):
     keep[4 * N + 100 : 4 * N + 400] = False  # a run of lost frames, period 4
     keep[N // 2] = False  # inside the skipped transient period: not counted
     meas = estimate(m, keep=keep)
-    assert meas.periods_dropped == 2
-    assert meas.periods_used == 3
+    # the lost samples after the transient are filled from the same phase of the other periods
+    assert meas.samples_filled == 5 + 300
+    assert meas.periods_used == 5
     G_ref = plant_response(montech, meas.freq_hz)
+    db, deg, sel = g_errors(meas.freq_hz, measured_G(meas), G_ref, meas.coherence)
+    assert sel.sum() > 400
+    assert np.abs(db).max() < MAX_DB and np.abs(deg).max() < MAX_DEG
+    # 5 % of the samples lost at random, everywhere: still within the bounds
+    keep = rng.random(n_ticks) > 0.05
+    keep[: 2 * N] = True
+    meas = estimate(m, keep=keep)
+    assert meas.samples_filled > 0.03 * meas.periods_used * N
     db, deg, sel = g_errors(meas.freq_hz, measured_G(meas), G_ref, meas.coherence)
     assert sel.sum() > 400
     assert np.abs(db).max() < MAX_DB and np.abs(deg).max() < MAX_DEG
@@ -174,11 +183,10 @@ def test_periods_are_aligned_to_the_start_tick(montech_meas):
 
 
 def test_too_few_periods_is_an_error(montech_meas):
+    """A record that ends within the second period after the transient holds one whole period: refused."""
     m, _ = montech_meas
-    keep = np.ones(m.signals.tick.size, dtype=bool)
-    for p in (1, 2, 3, 4):
-        keep[p * N + 10] = False
-    with pytest.raises(ValueError, match="usable whole period"):
+    keep = m.signals.tick - m.signals.tick[0] < 2 * N + N // 2
+    with pytest.raises(ValueError, match="whole period"):
         estimate(m, keep=keep)
 
 

@@ -18,6 +18,7 @@ from pathlib import Path
 
 import can
 import canopen
+import numpy as np
 from rich.console import Console
 from rich.progress import BarColumn, Progress, TextColumn, TimeElapsedColumn
 
@@ -28,7 +29,7 @@ ROOT = Path(__file__).resolve().parent.parent
 DEFAULT_PLANT = ROOT / "plants" / "montech-belt.toml"
 PHASES = ("connect", "measure", "fit", "PI design", "write", "verify")
 
-console = Console(stderr=True)
+console = Console(stderr=True, soft_wrap=True)  # messages stay whole lines when piped
 
 
 @contextlib.contextmanager
@@ -185,6 +186,164 @@ def cmd_demo(args: argparse.Namespace) -> int:
     return 0
 
 
+def analyse_frames(frames, node_id: int | None, peaking_db: float, extra: dict) -> list[dict]:
+    """Replay every session of `node_id` (or of every node) found in `frames`."""
+    from .replay import ObjectNames, ReplayError, find_nodes, replay_session, split_sessions
+
+    nodes = [node_id] if node_id else find_nodes(frames)
+    if not nodes:
+        raise ReplayError("no node answered an SDO request in the log: it holds no measurement")
+    names = ObjectNames()
+    own = {0x000, 0x77F}
+    for node in nodes:
+        own |= {
+            0x080 + node,
+            0x180 + node,
+            0x280 + node,
+            0x380 + node,
+            0x480 + node,
+            0x200 + node,
+            0x580 + node,
+            0x600 + node,
+            0x700 + node,
+        }
+    foreign = int((~frames.valid).sum() + (~np.isin(frames.arbitration_id[frames.valid], list(own))).sum())
+    reports = []
+    for node in nodes:
+        for session in split_sessions(frames, node, names):
+            try:
+                report = replay_session(session, peaking_db)
+            except ReplayError as error:
+                console.print(f"node {node}: {error}")
+                continue
+            report["replay"].update(extra, foreign_frames=foreign)
+            reports.append(report)
+    if not reports:
+        raise ReplayError("the log holds no complete measurement of a tuning session")
+    return reports
+
+
+def _show_reports(reports: list[dict], report_dir: Path | None, as_json: bool) -> None:
+    from .report import write_report
+
+    for k, report in enumerate(reports):
+        for entry in report["replay"]["measurements"]:
+            if entry["lost"]:
+                console.print(
+                    f"node {report['node_id']}: measurement at tick {entry['start_tick']}: "
+                    f"{entry['lost']} samples lost ({100 * entry['lost_share']:.2f} %)"
+                )
+        if report_dir is not None:
+            folder = report_dir if len(reports) == 1 else report_dir / f"node{report['node_id']}-{k + 1}"
+            write_report(report, folder)
+            console.print(f"report: {folder / 'report.html'}")
+        report.setdefault("timing", {"wall_s": 0.0, "drive_time_s": 0.0})
+        _print_result(report, as_json)
+
+
+def cmd_replay(args: argparse.Namespace) -> int:
+    from .logfile import read_log
+    from .replay import Frames
+
+    log = read_log(args.log)
+    for problem in log.problems[:10]:
+        console.print(f"{args.log}:{problem.line}: skipped: {problem.reason}")
+    if len(log.problems) > 10:
+        console.print(f"{args.log}: {len(log.problems)} broken lines skipped in all")
+    if log.dropcounts:
+        dropped = sum(d.count for d in log.dropcounts)
+        console.print(f"{args.log}: the capture reports {dropped} dropped frames (DROPCOUNT)")
+    if args.play:
+        if not args.interface or not args.channel:
+            raise ValueError("replay --play needs --interface and --channel")
+        return play(log, args.interface, args.channel, args.speed)
+    extra = {
+        "log": str(args.log),
+        "frames": len(log),
+        "broken_lines": len(log.problems),
+        "dropcount": sum(d.count for d in log.dropcounts),
+    }
+    reports = analyse_frames(Frames.from_log(log), args.node_id, args.peaking_db, extra)
+    _show_reports(reports, Path(args.report) if args.report else None, args.json)
+    return 0
+
+
+def play(log, interface: str, channel: str, speed: float) -> int:
+    """Send the logged frames onto a bus with their original timing, scaled by `speed`."""
+    import time
+
+    if not speed > 0:
+        raise ValueError(f"--speed must be > 0 (got {speed:g})")
+    bus = can.Bus(interface=interface, channel=channel)
+    sent = 0
+    try:
+        start_wall, start_log = time.perf_counter(), None
+        for message in log.messages():
+            if np.isfinite(message.timestamp):
+                start_log = message.timestamp if start_log is None else start_log
+                due = start_wall + (message.timestamp - start_log) / speed
+                delay = due - time.perf_counter()
+                if delay > 0:
+                    time.sleep(delay)
+            bus.send(message)
+            sent += 1
+    finally:
+        bus.shutdown()
+    console.print(f"played {sent} frames onto {interface}:{channel} at {speed:g}x")
+    return 0
+
+
+def cmd_listen(args: argparse.Namespace) -> int:
+    """Passive: record the bus (sending nothing) until a session ends or Ctrl-C, then analyse."""
+    import time
+
+    from .replay import Frames
+
+    try:
+        bus = can.Bus(interface=args.interface, channel=args.channel, receive_own_messages=False)
+    except (can.CanError, OSError, ValueError, ImportError) as error:
+        raise DriveError(
+            f"cannot open CAN interface {args.interface!r} channel {args.channel!r}: {error}"
+        ) from None
+    recorded: list[can.Message] = []
+    ended = [0.0]
+    nodes = {args.node_id} if args.node_id else set(range(1, 128))
+
+    def on_message(message: can.Message) -> None:
+        recorded.append(message)
+        data = message.data
+        # a commissioning-session commit or abort: 0x2100 sub 1 = 2 or 3, written to a node we watch
+        if (
+            0x600 < message.arbitration_id <= 0x67F
+            and message.arbitration_id - 0x600 in nodes
+            and len(data) == 8
+            and data[0] & 0xE0 == 0x20
+            and data[1:4] == b"\x00\x21\x01"
+            and data[4] in (2, 3)
+        ):
+            ended[0] = time.monotonic()
+
+    notifier = can.Notifier(bus, [on_message])
+    console.print(f"listening on {args.interface}:{args.channel} (nothing is sent); Ctrl-C to stop")
+    try:
+        deadline = time.monotonic() + args.duration if args.duration else None
+        while not (ended[0] and time.monotonic() - ended[0] > 0.5):
+            if deadline is not None and time.monotonic() > deadline:
+                break
+            time.sleep(0.05)
+    except KeyboardInterrupt:
+        pass
+    finally:
+        notifier.stop()
+        bus.shutdown()
+    console.print(f"recorded {len(recorded)} frames")
+    reports = analyse_frames(
+        Frames.from_messages(recorded), args.node_id, args.peaking_db, {"frames": len(recorded)}
+    )
+    _show_reports(reports, Path(args.report) if args.report else None, args.json)
+    return 0
+
+
 def _bus_arguments(parser: argparse.ArgumentParser) -> None:
     parser.add_argument("--interface", default="socketcan", help="python-can interface (default socketcan)")
     parser.add_argument("--channel", default="vcan0", help="python-can channel (default vcan0)")
@@ -225,6 +384,28 @@ def build_parser() -> argparse.ArgumentParser:
     params.add_argument("--file", help="dump / load: the parameter file (JSON)")
     _bus_arguments(params)
     params.set_defaults(func=cmd_params)
+
+    replay = sub.add_parser("replay", help="re-analyse a captured log offline, or play it onto a bus")
+    replay.add_argument("log", help="candump (-L, -l, default with or without -t), asc, blf, trc, csv, mf4")
+    replay.add_argument("--node-id", type=int, help="the drive's node id (default: every node in the log)")
+    replay.add_argument("--peaking-db", type=float, default=1.0, help="the target of the recorded session")
+    replay.add_argument("--report", help="report folder")
+    replay.add_argument("--json", action="store_true", help="print report.json to stdout")
+    replay.add_argument("--play", action="store_true", help="send the frames onto --interface/--channel")
+    replay.add_argument("--interface", help="python-can interface (with --play)")
+    replay.add_argument("--channel", help="python-can channel (with --play)")
+    replay.add_argument("--speed", type=float, default=1.0, help="playback speed factor (with --play)")
+    replay.set_defaults(func=cmd_replay)
+
+    listen = sub.add_parser("listen", help="analyse the measurements seen on a bus, sending nothing")
+    listen.add_argument("--interface", default="socketcan")
+    listen.add_argument("--channel", default="vcan0")
+    listen.add_argument("--node-id", type=int, help="the drive's node id (default: every node seen)")
+    listen.add_argument("--peaking-db", type=float, default=1.0)
+    listen.add_argument("--duration", type=float, help="stop after this many seconds (default: session end)")
+    listen.add_argument("--report", help="report folder")
+    listen.add_argument("--json", action="store_true")
+    listen.set_defaults(func=cmd_listen)
 
     demo = sub.add_parser("demo", help="emulator and tuner in one process on the virtual bus")
     demo.add_argument("--plant", default=str(DEFAULT_PLANT), help="plant file (default montech-belt)")

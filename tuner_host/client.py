@@ -21,6 +21,8 @@ import can
 import canopen
 from canopen.objectdictionary import ODRecord
 
+from drive_emulator.object_dictionary import velocity_from_bus, velocity_to_bus
+
 from .fit import MotorData
 
 DEFAULT_EDS = Path(__file__).resolve().parent.parent / "dbc" / "servostar-emu.eds"
@@ -29,7 +31,6 @@ PARAMETER_INDICES = range(0x2000, 0x2100)  # the parameter table's records
 HOST_NODE_ID = 0x7F
 SIGNATURE_SAVE = 0x65766173
 SIGNATURE_LOAD = 0x64616F6C
-VELOCITY_UNIT_RAD_S = 2 * 3.141592653589793 / 2**20 / 250e-6  # S300: increments per 250 us at 2^20 counts
 EXCITATION_END_REASONS = ("none", "complete", "max_duration", "limit", "stopped")
 DRIVE_STATES = ("disabled", "enabled", "fault")
 FAULT_BITS = {1: "overspeed", 2: "current_clamp_time", 4: "bad_plant_state", 8: "host_heartbeat_lost"}
@@ -270,9 +271,11 @@ class DriveClient:
         for word in words:
             self.node.sdo[0x6040].raw = word
 
-    def set_velocity(self, velocity_rad_s: float) -> None:
-        """Target velocity (0x60FF, S300 units on the bus)."""
-        self.node.sdo[0x60FF].raw = round(velocity_rad_s / VELOCITY_UNIT_RAD_S)
+    def set_velocity(self, velocity_rad_s: float) -> float:
+        """Target velocity (0x60FF, S300 units on the bus); returns the velocity commanded, rad/s."""
+        units = velocity_to_bus(velocity_rad_s)
+        self.node.sdo[0x60FF].raw = units
+        return velocity_from_bus(units)
 
     def start_excitation(self) -> int:
         """Start the configured excitation; returns the tick of its first sample."""

@@ -36,8 +36,8 @@ class LoopMeasurement:
         0..1, between the excitation and v at each bin over the periods used.
     periods_used : int
         Whole periods averaged.
-    periods_dropped : int
-        Periods (after the skipped transient) discarded because ticks were missing inside them.
+    samples_filled : int
+        Samples lost on the bus and filled with the mean of their phase over the other periods.
     """
 
     freq_hz: np.ndarray
@@ -45,7 +45,7 @@ class LoopMeasurement:
     T: np.ndarray
     coherence: np.ndarray
     periods_used: int
-    periods_dropped: int
+    samples_filled: int
 
 
 def regenerate_excitation(spec: ExcitationSpec, tick: np.ndarray, start_tick: int) -> np.ndarray:
@@ -76,7 +76,13 @@ def _period_spectra(
     start_tick: int,
     skip_periods: int,
 ) -> tuple[list[np.ndarray], int, int]:
-    """DFTs at `bins` of each complete period of each signal: ([shape (P, n_bins)] per signal, P, dropped)."""
+    """DFTs at `bins` of each whole period of each signal: ([shape (P, n_bins)] per signal, P, filled).
+
+    A sample lost on the bus is filled with the mean of the same phase in the other periods: the
+    signals are periodic in steady state, so that is their best estimate, and the period average the
+    estimator forms is the one of the received samples. Dropping every period with a hole instead
+    would discard nearly everything at a few per cent of random loss.
+    """
     n = int(period_ticks)
     if n < 2:
         raise ValueError(f"period_ticks must be >= 2 (got {period_ticks})")
@@ -93,24 +99,31 @@ def _period_spectra(
         raise ValueError(
             f"no samples after the {skip_periods} skipped period(s) of {n} ticks from tick {start_tick}"
         )
-    period = rel_kept // n
-    count = np.bincount(period)
-    last_rel = int(rel_kept[-1])
-    p_all = np.arange(count.size)
-    # Ticks each period should hold up to the last received one: a period cut short by the end of
-    # the record is not a loss, a hole before the last tick is.
-    expected = np.clip(last_rel - p_all * n + 1, 0, n)
-    valid = p_all >= skip_periods
-    complete = valid & (count == n)
-    dropped = int(np.sum(valid & (count < expected)))
-    good = np.flatnonzero(complete)
+    # whole periods up to the last received tick (a period cut short by the end of the record is not used)
+    periods = (int(rel_kept[-1]) + 1) // n - skip_periods
+    if periods < 1:
+        return [np.zeros((0, bins.size), dtype=complex) for _ in values], 0, 0
+    inside = rel_kept < (skip_periods + periods) * n
+    row = rel_kept[inside] // n - skip_periods
+    col = rel_kept[inside] % n
+    filled = periods * n - int(inside.sum())
     spectra = []
-    in_good = np.isin(period, good)
     for x in values:
-        block = x[in_good].reshape(good.size, n)  # rel_kept is sorted, so rows are periods in order
+        grid = np.full((periods, n), np.nan)
+        grid[row, col] = x[inside]
+        if filled:
+            with np.errstate(invalid="ignore"):
+                phase_mean = np.nanmean(grid, axis=0)
+            empty = np.isnan(phase_mean)
+            if empty.all():
+                raise ValueError("no sample of the period was received")
+            if empty.any():  # a phase lost in every period: interpolate along the period (circularly)
+                idx = np.arange(n)
+                phase_mean[empty] = np.interp(idx[empty], idx[~empty], phase_mean[~empty], period=n)
+            grid = np.where(np.isnan(grid), phase_mean[None, :], grid)
         # rfft then pick: one O(N log N) pass per period beats a direct DFT at ~N/2 bins.
-        spectra.append(np.fft.rfft(block, axis=1)[:, bins])
-    return spectra, int(good.size), dropped
+        spectra.append(np.fft.rfft(grid, axis=1)[:, bins])
+    return spectra, periods, filled
 
 
 def estimate_loop(
@@ -127,7 +140,7 @@ def estimate_loop(
 
     The record is cut into whole periods aligned to `start_tick` (period p covers ticks
     ``start_tick + p N .. start_tick + p N + N - 1``); the first `skip_periods` are skipped (transient);
-    every later period with a missing tick is dropped and counted. Per remaining period p and bin m::
+    a sample lost on the bus is filled with the mean of its phase over the other periods. Per period p and bin m::
 
         L = sum_p conj(X_p) V_p / sum_p conj(X_p) E_p
         T = sum_p conj(X_p) V_p / sum_p |X_p|^2
@@ -168,13 +181,12 @@ def estimate_loop(
     for name, arr in (("e", e), ("v", v), ("excitation", excitation)):
         if np.shape(arr) != tick.shape:
             raise ValueError(f"{name} has shape {np.shape(arr)}, tick has {tick.shape}")
-    (X, E, V), used, dropped = _period_spectra(
+    (X, E, V), used, filled = _period_spectra(
         tick, (excitation, e, v), period_ticks, bins, start_tick, skip_periods
     )
     if used < 2:
         raise ValueError(
-            f"only {used} usable whole period(s) of {period_ticks} ticks after skipping {skip_periods} "
-            f"({dropped} dropped for missing ticks); need at least 2"
+            f"only {used} whole period(s) of {period_ticks} ticks after skipping {skip_periods}; need at least 2"
         )
     s_xv = np.sum(np.conj(X) * V, axis=0)
     s_xe = np.sum(np.conj(X) * E, axis=0)
@@ -189,7 +201,7 @@ def estimate_loop(
         T=s_xv / s_xx,
         coherence=np.clip(coherence, 0.0, 1.0),
         periods_used=used,
-        periods_dropped=dropped,
+        samples_filled=filled,
     )
 
 

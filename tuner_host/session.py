@@ -478,7 +478,7 @@ class TuningSession:
         c.configure_stream(True)
         stream_start = int(c.node.sdo["stream"]["start_tick"].raw)
         self.capture.anchor(stream_start)
-        c.set_velocity(size)
+        size = c.set_velocity(size)  # the velocity the bus can carry, as a replay reads it
         settle_ticks = round(STEP_SETTLE_S / TS_V)
         self.capture.wait_for_tick(stream_start + settle_ticks, 20.0)
         c.set_velocity(0.0)

@@ -14,6 +14,12 @@ R=${1:?usage: guest-test.sh RESULTS}
 export HOME=/tmp/home XDG_CACHE_HOME=/tmp/cache MPLCONFIGDIR=/tmp/matplotlib NUMBA_CACHE_DIR=/tmp/numba-cache
 export MPLBACKEND=Agg PYTHONDONTWRITEBYTECODE=1 PYTHONUNBUFFERED=1 COLUMNS=120
 mkdir -p "$HOME" "$XDG_CACHE_HOME" "$MPLCONFIGDIR" "$NUMBA_CACHE_DIR"
+# run.sh compiled the drive's loop for numba's generic target on the host (3 min under TCG otherwise);
+# numba needs a writable cache folder, so the read-only copy goes to the tmpfs.
+if [ -n "${SC_NUMBA_CACHE:-}" ] && [ -d "$SC_NUMBA_CACHE" ]; then
+    cp -a "$SC_NUMBA_CACHE/." "$NUMBA_CACHE_DIR/"
+    export NUMBA_CPU_NAME=generic
+fi
 
 uptime_s() { cut -d' ' -f1 /proc/uptime; }
 log() { echo "guest-test: [$(uptime_s) s] $*" | tee -a "$R/guest.log"; }

@@ -27,9 +27,11 @@ VM_TIMEOUT=${SOCKETCAN_VM_TIMEOUT:-540}
 CACHE=${SOCKETCAN_CACHE:-$ROOT/.cache/socketcan}
 OUT=${SOCKETCAN_OUT:-$ROOT/out/socketcan/$(date +%Y%m%d-%H%M%S)}
 PY=$ROOT/.venv/bin/python
-# insmod order (each after what it depends on); can-dev is not needed by vcan but loads cleanly
+NUMBA_CACHE=$CACHE/numba-generic
+# insmod order (each after what it depends on). can-bcm: python-can's send_periodic (canopen's heartbeat
+# producer) opens a CAN_BCM socket, EPROTONOSUPPORT without it. can-dev is not needed by vcan.
 MODULES="virtio_ring virtio virtio_pci_modern_dev virtio_pci_legacy_dev virtio_pci netfs fscache 9pnet
-9pnet_virtio 9p can can-raw can-dev vcan"
+9pnet_virtio 9p can can-raw can-bcm can-dev vcan"
 STREAM_ID=281 # TPDO2 of node 1 (0x280 + 1), the velocity stream
 
 say() { echo "socketcan: $*" >&2; }
@@ -67,6 +69,11 @@ newest_kernel_package() {
         | sort -V | tail -n 1
 }
 
+modules_cached() {
+    local m
+    for m in $MODULES; do [ -f "$KDIR/modules/$m.ko" ] || return 1; done
+}
+
 # Sets KDIR: $CACHE/<package>_<version>, holding vmlinuz, modules/<name>.ko and release.
 ensure_kernel() {
     local pkg=${SOCKETCAN_KERNEL_PKG:-} version=""
@@ -80,15 +87,15 @@ ensure_kernel() {
     fi
     if [ -z "$pkg" ] || [ -z "$version" ]; then
         # no package lists (offline): the newest complete cache entry
-        KDIR=$(ls -d "$CACHE"/linux-image-6.1.0-*-amd64_* 2> /dev/null | sort -V | while read -r d; do
-            [ -f "$d/.complete" ] && echo "$d"
+        KDIR=$(ls -d "$CACHE"/linux-image-6.1.0-*-amd64_* 2> /dev/null | sort -V | while read -r KDIR; do
+            [ -f "$KDIR/.complete" ] && modules_cached && echo "$KDIR"
         done | tail -n 1)
         [ -n "$KDIR" ] || die "apt-cache knows no linux-image-6.1.0-*-amd64 and nothing is cached in $CACHE"
         say "apt-cache has no 6.1 kernel; using the cached $(basename "$KDIR")"
         return
     fi
     KDIR=$CACHE/${pkg}_$version
-    if [ -f "$KDIR/.complete" ]; then
+    if [ -f "$KDIR/.complete" ] && modules_cached; then
         say "kernel $pkg $version (cached in $KDIR)"
         return
     fi
@@ -134,16 +141,45 @@ build_initramfs() {
     rm -rf "$tree"
 }
 
+# --------------------------------------------------------------------------------- numba's cache
+# The drive's compiled loop takes ~7 s to compile on this host and ~3 min under TCG, so it is compiled
+# here, for numba's generic x86-64 target (the host's and the guest's CPU features differ, a generic
+# build loads on both), by starting the emulator briefly on python-can's virtual bus. The guest copies
+# this cache to its tmpfs and runs with the same NUMBA_CPU_NAME. numba recompiles when a source changes.
+prewarm_numba() {
+    mkdir -p "$NUMBA_CACHE"
+    local log=$OUT/prewarm-emulator.err t=0 pid
+    set -m # the background job keeps SIGINT (Python's KeyboardInterrupt) at its default
+    NUMBA_CPU_NAME=generic NUMBA_CACHE_DIR=$NUMBA_CACHE MPLBACKEND=Agg "$ROOT/.venv/bin/drive-emulator" run \
+        --interface virtual --channel "socketcan-prewarm-$$" --pacing "$PACING" \
+        --param-file "$OUT/prewarm-params.json" > /dev/null 2> "$log" &
+    pid=$!
+    set +m
+    until grep -q "Ctrl-C stops" "$log"; do
+        kill -0 "$pid" 2> /dev/null || break
+        [ "$t" -lt 1500 ] || break
+        sleep 0.2
+        t=$((t + 1))
+    done
+    kill -INT "$pid" 2> /dev/null || true
+    wait "$pid" || true
+    grep -q "Ctrl-C stops" "$log" || die "the emulator did not start on the host's virtual bus (see $log)"
+}
+
 # ------------------------------------------------------------------------------------------- the run
 mkdir -p "$OUT" "$CACHE"
 OUT=$(cd "$OUT" && pwd)
 ensure_tools
 ensure_kernel
 build_initramfs
+t_prewarm=$(date +%s.%N)
+prewarm_numba
+say "numba cache ready in $(awk -v a="$t_prewarm" -v b="$(date +%s.%N)" 'BEGIN { printf "%.1f", b - a }') s"
 {
     printf 'SC_PROJECT=%q\n' "$ROOT"
     printf 'SC_PACING=%q\n' "$PACING"
     printf 'SC_TUNE_TIMEOUT=%q\n' "$TUNE_TIMEOUT"
+    printf 'SC_NUMBA_CACHE=%q\n' "$NUMBA_CACHE"
 } > "$OUT/guest.env"
 
 say "booting $(cat "$KDIR/release") under QEMU TCG (limit ${VM_TIMEOUT} s); run folder $OUT"
@@ -226,7 +262,7 @@ fi
 # ----------------------------------------------------------------------------------------------------
 
 # timings from the guest's uptime stamps (console.log, guest.log)
-stamp() { sed -n "s/.*\[\([0-9.]*\) s\] $1.*/\1/p" "$2" 2> /dev/null | head -n 1; }
+stamp() { sed -n "s/.*\[\([0-9.]*\) s\] $1.*/\1/p" "$2" 2> /dev/null | head -n 1 || true; }
 boot_s=$(stamp "host root mounted" "$OUT/console.log")
 session_s=$(stamp "session done" "$OUT/guest.log")
 overruns=$(tr '\r' '\n' < "$OUT/emulator.err" 2> /dev/null | grep -o 'overruns [0-9]*' | tail -n 1 || true)
