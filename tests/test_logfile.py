@@ -225,10 +225,14 @@ def test_odd_l_log(tmp_path):
 def test_odd_log_as_lines_same_as_file(tmp_path):
     content, frames, problems, _, _, _ = build_odd_log()
     text = content.decode("utf-8", errors="replace")
-    for lines in (text.splitlines(keepends=True), text.split("\n")):
-        log = parse_candump_lines(lines)
-        assert_frames(log, frames)
-        assert [p.line for p in log.problems] == sorted(problems)
+    log = parse_candump_lines(text.splitlines(keepends=True))
+    assert_frames(log, frames)
+    assert [p.line for p in log.problems] == sorted(problems)
+    # items without terminators cannot show a truncated write: the cut last line is a 3-byte frame
+    log = parse_candump_lines(text.split("\n"))
+    assert_frames(log.select(np.arange(len(frames))), frames)
+    assert len(log) == len(frames) + 1 and log.data[-1, :4].tolist() == [0xDE, 0xAD, 0xBE, 0]
+    assert [p.line for p in log.problems] == sorted(problems)[:-1]
 
 
 def test_unterminated_single_line_and_splitlines_are_not_truncation():
@@ -326,7 +330,7 @@ def test_default_format_variants(tmp_path, kind):
         np.testing.assert_allclose(log.timestamp, [f.ts - T0 for f in frames], rtol=0, atol=1.5e-6)
         assert log.timestamp_kind == "relative"
     elif kind == "d":
-        np.testing.assert_allclose(np.cumsum(log.timestamp), [f.ts - T0 for f in frames], atol=1e-4)
+        np.testing.assert_allclose(np.cumsum(log.timestamp), [f.ts - frames[0].ts for f in frames], atol=1e-4)
     else:
         assert np.isnan(log.timestamp).all() and log.timestamp_kind == "none"
         assert log.backwards_timestamps == 0
@@ -423,8 +427,11 @@ def test_messages_round_trip_through_python_can_writer(tmp_path):
             logger.on_message_received(msg)
     again = read_log(out)
     assert len(again) == len(picked) > 300
-    for name in ("arbitration_id", "is_extended", "is_remote", "is_fd", "fd_flags", "dlc", "channel"):
+    for name in ("arbitration_id", "is_extended", "is_remote", "is_fd", "fd_flags", "channel"):
         assert getattr(again, name).tolist() == getattr(picked, name).tolist(), name
+    # python-can's writer drops the length of remote frames ("123#R")
+    data_frames = ~picked.is_remote
+    assert (again.dlc[data_frames] == picked.dlc[data_frames]).all() and (again.dlc[~data_frames] == 0).all()
     assert (again.data == picked.data).all()
 
 

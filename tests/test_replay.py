@@ -11,13 +11,12 @@ from pathlib import Path
 import can
 import numpy as np
 import pytest
+from sessions import tune
 
 from tuner_host.cli import analyse_frames, main, play
 from tuner_host.logfile import read_log
 from tuner_host.replay import Frames, ReplayError
 from tuner_host.report import complex_from_json
-
-from sessions import tune
 
 ROOT = Path(__file__).resolve().parent.parent
 

@@ -140,7 +140,8 @@ def estimate_loop(
 
     The record is cut into whole periods aligned to `start_tick` (period p covers ticks
     ``start_tick + p N .. start_tick + p N + N - 1``); the first `skip_periods` are skipped (transient);
-    a sample lost on the bus is filled with the mean of its phase over the other periods. Per period p and bin m::
+    a sample lost on the bus is filled with the mean of its phase over the other periods.
+    Per period p and bin m::
 
         L = sum_p conj(X_p) V_p / sum_p conj(X_p) E_p
         T = sum_p conj(X_p) V_p / sum_p |X_p|^2
@@ -186,7 +187,8 @@ def estimate_loop(
     )
     if used < 2:
         raise ValueError(
-            f"only {used} whole period(s) of {period_ticks} ticks after skipping {skip_periods}; need at least 2"
+            f"only {used} whole period(s) of {period_ticks} ticks after skipping {skip_periods}; "
+            "need at least 2"
         )
     s_xv = np.sum(np.conj(X) * V, axis=0)
     s_xe = np.sum(np.conj(X) * E, axis=0)

@@ -446,7 +446,7 @@ class _CandumpParser:
         if frame is None:  # comment, DROPCOUNT, error explanation
             return
         if truncated:
-            self._problem(ln, raw, "last line has no line terminator (truncated write?): frame skipped")
+            self._problem(ln, raw, "truncated last line (no line terminator): frame skipped")
             self.n_default -= self.last_default
             return
         self.slow.append(frame)
