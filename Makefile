@@ -4,7 +4,7 @@ VENV := .venv
 PY := $(VENV)/bin/python
 STAMP := $(VENV)/.installed
 
-.PHONY: demo test bench lint clean
+.PHONY: demo test bench lint clean hub vcan
 
 $(STAMP): pyproject.toml
 	$(PYTHON) -m venv $(VENV)
@@ -21,9 +21,19 @@ test: $(STAMP)
 bench: $(STAMP)
 	$(PY) -m benchmarks.run
 
+# cross-process CAN without vcan: a python-can-remote hub, bound to 127.0.0.1 only
+hub: $(STAMP)
+	$(PY) -m can_remote -i virtual -c hub -H 127.0.0.1
+
+# a virtual SocketCAN interface (Linux with vcan support, as root)
+vcan:
+	ip link add dev vcan0 type vcan 2>/dev/null || true
+	ip link set vcan0 txqueuelen 10000
+	ip link set up vcan0
+
 lint: $(STAMP)
-	$(VENV)/bin/ruff check drive_emulator tests benchmarks
-	$(VENV)/bin/ruff format --check drive_emulator tests benchmarks
+	$(VENV)/bin/ruff check drive_emulator tuner_host tests benchmarks
+	$(VENV)/bin/ruff format --check drive_emulator tuner_host tests benchmarks
 
 clean:
 	rm -rf $(VENV) build *.egg-info

@@ -198,6 +198,38 @@ def tuning_session(runs: int) -> dict:
     }
 
 
+def stream_decoding(frames_n: int = 1_000_000, cantools_n: int = 50_000, repeats: int = 5) -> dict:
+    """Vectorised stream decoding (numpy over the raw frames) against cantools' per-frame decode."""
+    import cantools
+
+    from drive_emulator.stream import STREAM_SCALE_VELOCITY, decode_frames, pack_velocity_frames
+
+    rng = np.random.default_rng(0)
+    tick = np.arange(frames_n, dtype=np.int64)
+    frames = pack_velocity_frames(tick, rng.normal(0, 10, frames_n), rng.normal(0, 100, frames_n))
+    numpy_rates = []
+    for _ in range(repeats):
+        start = time.perf_counter()
+        decode_frames(frames, STREAM_SCALE_VELOCITY)
+        numpy_rates.append(frames_n / (time.perf_counter() - start))
+    db = cantools.database.load_file(str(ROOT / "dbc" / "servostar-emu.dbc"))
+    message = db.get_message_by_frame_id(0x281)
+    payloads = [bytes(row) for row in frames[:cantools_n]]
+    cantools_rates = []
+    for _ in range(repeats):
+        start = time.perf_counter()
+        for payload in payloads:
+            message.decode(payload)
+        cantools_rates.append(cantools_n / (time.perf_counter() - start))
+    return {
+        "numpy_frames_per_s_median": statistics.median(numpy_rates),
+        "cantools_frames_per_s_median": statistics.median(cantools_rates),
+        "ratio": statistics.median(numpy_rates) / statistics.median(cantools_rates),
+        "frames_numpy": frames_n,
+        "frames_cantools": cantools_n,
+    }
+
+
 def main() -> int:
     parser = argparse.ArgumentParser(description=__doc__.splitlines()[0])
     parser.add_argument("--runs", type=int, default=5, help="free-running runs per case")
@@ -216,6 +248,8 @@ def main() -> int:
     paced = realtime_pacing(args.realtime_s)
     print(f"real time with the full CAN stream for {args.can_s:g} s ...", flush=True)
     stream = can_stream(args.can_s)
+    print("stream decoding ...", flush=True)
+    decoding = stream_decoding()
     print(f"{args.sessions} tuning sessions on the default plant ...", flush=True)
     session = tuning_session(args.sessions)
     results = {
@@ -235,6 +269,7 @@ def main() -> int:
         "realtime": paced,
         "can_stream": stream,
         "tuning_session": session,
+        "stream_decoding": decoding,
     }
     fr = results["free_running"]
     rows = [
@@ -278,6 +313,13 @@ def main() -> int:
     ]
     verified = session["verified"]
     rows += [
+        (
+            "stream decode: numpy / cantools (median)",
+            "{:.1f} M / {:.0f} k frames/s".format(
+                decoding["numpy_frames_per_s_median"] / 1e6, decoding["cantools_frames_per_s_median"] / 1e3
+            ),
+            f"ratio {decoding['ratio']:.0f}x; target >= 1 M/s and >= 10x",
+        ),
         (
             "tuning session (demo): wall / drive time (median)",
             f"{session['wall_s_median']:.1f} / {session['drive_time_s_median']:.1f} s",

@@ -1,4 +1,4 @@
-"""Measures taken from recorded signals: step-response figures and the FRF of a periodic excitation."""
+"""Measures taken from recorded signals: step-response figures."""
 
 from __future__ import annotations
 
@@ -49,22 +49,3 @@ def step_metrics(t_s: np.ndarray, y: np.ndarray, target: float, band: float = 0.
         settling = float(t_s[outside[-1] + 1])
     tail = max(1, y.size // 10)
     return StepMetrics(overshoot, rise, settling, float(np.mean(y[-tail:] - 1.0) * target))
-
-
-def periodic_frf(
-    output: np.ndarray, input_: np.ndarray, period: int, bins: np.ndarray, skip_periods: int = 1
-) -> np.ndarray:
-    """Output/input at DFT `bins` of a steady periodic excitation with `period` samples.
-
-    The records are cut into whole periods (the first `skip_periods` dropped as transient), averaged
-    period by period (which removes noise that is not periodic) and divided at the excited bins.
-    """
-    n = (len(output) // period) - skip_periods
-    if n < 1:
-        raise ValueError(
-            f"need more than {skip_periods} whole periods of {period} samples (got {len(output)})"
-        )
-    start = skip_periods * period
-    out = np.asarray(output[start : start + n * period]).reshape(n, period).mean(axis=0)
-    inp = np.asarray(input_[start : start + n * period]).reshape(n, period).mean(axis=0)
-    return np.fft.rfft(out)[bins] / np.fft.rfft(inp)[bins]

@@ -50,30 +50,30 @@ def random_frames(n: int, seed: int = 1, channel: str = "vcan0") -> list[F]:
     return frames
 
 
+def ident(f: F) -> str:
+    """The id as candump prints it (error frames with CAN_ERR_FLAG)."""
+    if f.err:
+        return f"{f.can_id | 0x20000000:08X}"
+    return f"{f.can_id:08X}" if f.ext else f"{f.can_id:03X}"
+
+
 def l_line(f: F, decimals: int = 6) -> str:
     """A candump -L line (as can-utils lib.c writes it)."""
-    if f.err:
-        ident = f"{f.can_id | 0x20000000:08X}"
-    else:
-        ident = f"{f.can_id:08X}" if f.ext else f"{f.can_id:03X}"
     if f.rtr:
         body = "R" + (str(f.length) if f.length else "") + (f"_{f.len8:X}" if f.len8 else "")
     elif f.fd:
         body = f"#{f.fd_flags:X}{f.data.hex().upper()}"
     else:
         body = f.data.hex().upper() + (f"_{f.len8:X}" if f.len8 else "")
-    return f"({f.ts:.{decimals}f}) {f.channel} {ident}#{body}"
+    return f"({f.ts:.{decimals}f}) {f.channel} {ident(f)}#{body}"
 
 
 def default_line(f: F, stamp: str = "") -> str:
     """A line of candump's default console output, `stamp` being the "(...)" of -t a/d/z/A."""
-    ident = f"{f.can_id:08X}" if (f.ext or f.err) else f"{f.can_id:03X}"
-    if f.err:
-        ident = f"{f.can_id | 0x20000000:08X}"
     length = f"[{f.length:02d}]" if f.fd else (f"{{{f.len8:X}}}" if f.len8 else f"[{f.length}]")
     tail = "remote request" if f.rtr else " ".join(f"{b:02X}" for b in f.data)
     prefix = f" {stamp} " if stamp else " "
-    return f"{prefix} {f.channel}  {ident}   {length}  {tail}"
+    return f"{prefix} {f.channel}  {ident(f)}   {length}  {tail}"
 
 
 def assert_frames(log, expected: list[F], ts_tol: float | None = 1e-6) -> None:
@@ -173,7 +173,7 @@ def build_odd_log() -> tuple[bytes, list[F], dict[int, str], int, int, list[int]
         elif kind == 9:
             add(line + "\r", f)  # CRLF
         elif kind == 10 and k % 40 == 10:
-            add(line.replace("vcan0 ", "vcan0 ").lower().replace("vcan0", "vcan0"), f)  # lowercase hex
+            add(line.lower(), f)  # lowercase hex
         else:
             add(line, f)
         if k == 50:
@@ -386,6 +386,22 @@ def test_python_can_formats_round_trip(tmp_path, suffix):
     assert log.line.tolist() == list(range(1, 501))
     steps = np.diff(log.timestamp)
     np.testing.assert_allclose(steps, np.diff([f.ts for f in frames]), atol=2e-5)
+    np.testing.assert_allclose(log.timestamp, [f.ts for f in frames], rtol=0, atol=1e-3)  # asc: ms start
+    assert log.timestamp_kind == "absolute"
+
+
+def test_gzipped_asc(tmp_path):
+    frames = random_frames(50, seed=12)
+    plain = tmp_path / "s.asc"
+    with can.Logger(str(plain)) as logger:
+        for msg in _messages(frames):
+            logger.on_message_received(msg)
+    packed = tmp_path / "s.asc.gz"
+    packed.write_bytes(gzip.compress(plain.read_bytes()))
+    a, b = read_log(plain), read_log(packed)
+    assert b.format == "asc" and len(b) == 50
+    assert (a.arbitration_id == b.arbitration_id).all() and (a.data == b.data).all()
+    assert (a.timestamp == b.timestamp).all()
 
 
 def test_python_can_reader_agrees_with_read_log(tmp_path):
@@ -522,9 +538,11 @@ def test_random_frames_round_trip(seed):
 def test_parse_rate():
     frames = random_frames(200_000, seed=2)
     lines = [l_line(f) + "\n" for f in frames]
-    t0 = time.perf_counter()
-    log = parse_candump_lines(lines)
-    elapsed = time.perf_counter() - t0
-    print(f"candump -L: {len(lines) / elapsed:,.0f} lines/s")
+    elapsed = []
+    for _ in range(3):  # the first run pays for fresh memory from the OS: report the best
+        t0 = time.perf_counter()
+        log = parse_candump_lines(lines)
+        elapsed.append(time.perf_counter() - t0)
+    print(f"candump -L: {len(lines) / min(elapsed):,.0f} lines/s (first run {len(lines) / elapsed[0]:,.0f})")
     assert len(log) == len(frames) and not log.problems
     assert log.arbitration_id[-1] == frames[-1].can_id

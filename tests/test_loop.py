@@ -13,9 +13,10 @@ from drive_emulator import model
 from drive_emulator.excitation import ExcitationSpec, excitation_sequence, excited_bins
 from drive_emulator.filters import FilterSpec
 from drive_emulator.plant import load_plant
-from drive_emulator.response import periodic_frf, step_metrics
+from drive_emulator.response import step_metrics
 from drive_emulator.simulate import simulate
 from drive_emulator.timing import TS_V
+from tuner_host.frf import estimate_loop
 
 PLANTS = Path(__file__).resolve().parent.parent / "plants"
 
@@ -44,7 +45,9 @@ def _prbs_measurement(plant, kp, filters=(), bits=11, periods=6, amplitude=20.0)
     bins = excited_bins(ExcitationSpec(kind="prbs", amplitude=amplitude, prbs_bits=bits), TS_V)
     f_hz = bins / (period * TS_V)
     keep = f_hz < 1000.0
-    measured = periodic_frf(run.signals.v, run.signals.e, period, bins[keep])
+    sig = run.signals
+    # the host's estimator (the excitation as instrument), on the firmware's recorded signals
+    measured = estimate_loop(sig.tick, sig.e, sig.v, sig.excitation, period, bins[keep], start_tick=0).L
     return f_hz[keep], measured, run
 
 

@@ -377,3 +377,91 @@ def test_cli_demo_json_and_errors(tmp_path, capsys):
     assert "no node 1 on the bus" in capsys.readouterr().err
     assert main(["tune", "--interface", "no-such-interface", "--channel", "x"]) == 2
     assert "cannot open CAN interface 'no-such-interface'" in capsys.readouterr().err
+
+
+def test_three_processes_on_the_hub(tmp_path):
+    """`make hub`, `drive-emulator run` and `servo-tune tune` as three processes over python-can-remote
+    on 127.0.0.1 (the cross-process bus for machines without vcan); the tuner's log replays offline to
+    the same result."""
+    port = _free_port()
+    url = f"ws://127.0.0.1:{port}/"
+    env = {**os.environ, "PYTHONUNBUFFERED": "1"}
+    procs = []
+    try:
+        procs.append(
+            subprocess.Popen(
+                [
+                    sys.executable,
+                    "-m",
+                    "can_remote",
+                    "-i",
+                    "virtual",
+                    "-c",
+                    f"hub{port}",
+                    "-H",
+                    "127.0.0.1",
+                    "-p",
+                    str(port),
+                ],
+                stdout=subprocess.DEVNULL,
+                stderr=subprocess.DEVNULL,
+                env=env,
+            )
+        )
+        time.sleep(1.5)
+        procs.append(
+            subprocess.Popen(
+                [
+                    sys.executable,
+                    "-m",
+                    "drive_emulator",
+                    "run",
+                    "--interface",
+                    "remote",
+                    "--channel",
+                    url,
+                    "--param-file",
+                    str(tmp_path / "p.json"),
+                ],
+                stdout=subprocess.DEVNULL,
+                stderr=subprocess.DEVNULL,
+                env=env,
+            )
+        )
+        time.sleep(3.0)
+        tuner = subprocess.run(
+            [
+                sys.executable,
+                "-m",
+                "tuner_host",
+                "tune",
+                "--interface",
+                "remote",
+                "--channel",
+                url,
+                "--report",
+                str(tmp_path / "report"),
+                "--json",
+            ],
+            capture_output=True,
+            text=True,
+            timeout=180,
+            env=env,
+        )
+        assert tuner.returncode == 0, tuner.stderr
+        report = json.loads(tuner.stdout)
+        assert report["outcome"] == "tuned"
+        assert abs(report["verified"]["peaking_db"] - 1.0) <= 0.5
+    finally:
+        for proc in reversed(procs):
+            proc.send_signal(signal.SIGINT)
+            try:
+                proc.wait(10)
+            except subprocess.TimeoutExpired:
+                proc.kill()
+    from tuner_host.cli import analyse_frames
+    from tuner_host.logfile import read_log
+    from tuner_host.replay import Frames
+
+    replayed = analyse_frames(Frames.from_log(read_log(tmp_path / "report" / "session.log")), 1, 1.0, {})[0]
+    assert replayed["result"] == report["result"]

@@ -41,6 +41,7 @@ and counted. Notes on the arrays:
 
 from __future__ import annotations
 
+import gc
 import gzip
 import os
 import re
@@ -236,6 +237,7 @@ _RTR = re.compile(r"[Rr]([0-8])?(?:_([0-9A-Fa-f]))?")
 _CC_DATA = re.compile(r"([0-9A-Fa-f.]*?)(?:_([0-9A-Fa-f]))?")
 _TS_DECIMAL = re.compile(r"([0-9]+)(?:\.([0-9]+))?")
 _TS_DATE = re.compile(r"(\d{4}-\d{2}-\d{2} \d{2}:\d{2}:\d{2})(?:\.([0-9]+))?")
+_CONTROL = re.compile(r"[\x00-\x08\x0b-\x1f\x7f]")
 _ANSI = re.compile(r"\x1b\[[0-9;]*[A-Za-z]")
 _FRAME_COUNT = re.compile(r"(\d+)\s+CAN\s+frame", re.IGNORECASE)
 _NUMBER = re.compile(r"\d+")
@@ -275,12 +277,12 @@ def _decimal_seconds(strings: list[str]) -> tuple[np.ndarray, np.ndarray]:
     lengths = np.fromiter(map(len, strings), dtype=np.int64, count=n)
     dots = np.fromiter(map(str.find, strings, ["."] * n), dtype=np.int64, count=n)
     absolute[:] = dots >= 10
-    key = lengths * 64 + dots
-    for k in np.unique(key):
+    key = (lengths << 20) | dots
+    for k in np.unique(key).tolist():
         rows = np.flatnonzero(key == k)
-        length, dot = divmod(int(k), 64)
+        length, dot = k >> 20, k & 0xFFFFF
         decimals = length - dot - 1
-        if dot > 12 or decimals > 9 or dot >= 64:
+        if dot > 12 or decimals > 9:
             out[rows] = [float(strings[r]) for r in rows.tolist()]
             continue
         joined = "".join([strings[r] for r in rows.tolist()]).encode("ascii")
@@ -473,7 +475,7 @@ class _CandumpParser:
                 raise _Bad("DROPCOUNT line without a count")
             self.dropcounts.append(DropCount(ln, int(m.group(1) if m.re is _FRAME_COUNT else m.group(0))))
             return None
-        if not st.isprintable():
+        if _CONTROL.search(st):
             raise _Bad("control characters in line (binary data?)")
         if st[0] == "(" and "#" in st:
             return self._parse_l(ln, st)
@@ -709,16 +711,24 @@ def _count_backwards(ts: np.ndarray) -> int:
 
 
 def _parse_text_blocks(blocks: Iterable[str], path: str) -> CanLog:
-    parser = _CandumpParser(path)
-    pending = ""
-    for chunk in blocks:
-        text = pending + chunk
-        cut = text.rfind("\n") + 1
-        pending = text[cut:]
-        if cut:
-            parser.feed(text[:cut], final=False)
-    parser.feed(pending, final=True)
-    return parser.finish()
+    # findall makes a tuple per line; with many live objects the cyclic collector would then spend ~40 %
+    # of the parse walking the heap. Nothing here creates cycles, so it is paused (refcounting goes on).
+    gc_was_enabled = gc.isenabled()
+    gc.disable()
+    try:
+        parser = _CandumpParser(path)
+        pending = ""
+        for chunk in blocks:
+            text = pending + chunk
+            cut = text.rfind("\n") + 1
+            pending = text[cut:]
+            if cut:
+                parser.feed(text[:cut], final=False)
+        parser.feed(pending, final=True)
+        return parser.finish()
+    finally:
+        if gc_was_enabled:
+            gc.enable()
 
 
 def parse_candump_lines(lines: Iterable[str], path: str = "<lines>") -> CanLog:
@@ -795,15 +805,17 @@ def _read_candump(path: Path, gz: bool) -> CanLog:
 
 
 def _read_python_can(path: Path, fmt: str, gz: bool) -> CanLog:
+    from can.io.generic import BinaryIOMessageReader
     from can.io.player import MESSAGE_READERS
 
     reader_type = MESSAGE_READERS["." + fmt]
+    kwargs = {"relative_timestamp": False} if fmt == "asc" else {}  # epoch times from the header date
     try:
         if gz:
-            binary = issubclass(reader_type, can.io.generic.BinaryIOMessageReader)
-            reader = reader_type(gzip.open(path, "rb" if binary else "rt"))  # noqa: SIM115 - reader.stop()
+            binary = issubclass(reader_type, BinaryIOMessageReader)
+            reader = reader_type(gzip.open(path, "rb" if binary else "rt"), **kwargs)  # noqa: SIM115
         else:
-            reader = reader_type(str(path))
+            reader = reader_type(str(path), **kwargs)
     except Exception as exc:  # noqa: BLE001 - any failure to open is a format problem of this file
         raise LogFormatError(f"{path}: cannot read as {fmt}: {type(exc).__name__}: {exc}") from exc
     ts, ids, ext, rtr, err, fd, flags, dlc, chans, datas = ([] for _ in range(10))
@@ -849,9 +861,17 @@ def _read_python_can(path: Path, fmt: str, gz: bool) -> CanLog:
         channel=channel,
         problems=problems,
         backwards_timestamps=_count_backwards(timestamp),
-        timestamp_kind="none" if n == 0 else ("none" if np.isnan(timestamp).all() else "absolute"),
+        timestamp_kind=_kind_of_seconds(timestamp),
     )
     return log
+
+
+def _kind_of_seconds(ts: np.ndarray) -> str:
+    valid = ts[~np.isnan(ts)]
+    if valid.size == 0:
+        return "none"
+    absolute = valid > 1e8  # after 1973: epoch seconds
+    return "absolute" if absolute.all() else ("relative" if not absolute.any() else "mixed")
 
 
 def read_log(path: str | os.PathLike, fmt: str | None = None) -> CanLog:
