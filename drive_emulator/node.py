@@ -438,9 +438,10 @@ class DriveNode:
             raise ParameterRangeError("consumer_heartbeat", f"producer node id {producer} is not valid", None)
         if self._consumer_id:
             self.network.unsubscribe(0x700 + self._consumer_id, self._on_host_heartbeat)
+        if producer != self._consumer_id:
+            self._host_last_seen = None  # monitoring starts with the first heartbeat received
         self._consumer_id = producer
         self._consumer_time_s = time_ms / 1000.0
-        self._host_last_seen = None  # monitoring starts with the first heartbeat received
         if producer and time_ms:
             self.network.subscribe(0x700 + producer, self._on_host_heartbeat)
 

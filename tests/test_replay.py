@@ -132,22 +132,35 @@ def test_a_log_without_a_measurement_says_so(tmp_path, capsys):
     assert main(["replay", str(tmp_path / "missing.log")]) == 2
 
 
-def test_playback_to_a_listener_equals_the_offline_replay(live):
-    """Playback onto one virtual bus with a passive listener on another handle of it."""
+def test_playback_to_a_listener_equals_the_offline_replay(live, capsys):
+    """Playback onto one virtual bus, `servo-tune listen` on another handle of it: the listener's
+    result equals the live (and so the offline) one."""
     report, log, _ = live
     channel = f"play-{uuid.uuid4().hex}"
-    listener_bus = can.Bus(interface="virtual", channel=channel)
-    recorded: list[can.Message] = []
-    notifier = can.Notifier(listener_bus, [recorded.append])
-    try:
-        parsed = read_log(log)
-        thread = threading.Thread(target=play, args=(parsed, "virtual", channel, 50.0))
-        thread.start()
-        thread.join(120)
-        time.sleep(0.5)
-    finally:
-        notifier.stop()
-        listener_bus.shutdown()
-    assert len(recorded) == len(parsed)
-    listened = analyse_frames(Frames.from_messages(recorded), 1, 1.0, {})[0]
-    assert_same(listened, report)
+    outcome: dict = {}
+
+    def listen() -> None:
+        outcome["code"] = main(
+            [
+                "listen",
+                "--interface",
+                "virtual",
+                "--channel",
+                channel,
+                "--node-id",
+                "1",
+                "--duration",
+                "120",
+                "--json",
+            ]
+        )
+
+    listener = threading.Thread(target=listen)
+    listener.start()
+    time.sleep(1.0)  # the listener's bus is open
+    play(read_log(log), "virtual", channel, 50.0)
+    listener.join(150)
+    assert outcome.get("code") == 0
+    listened = json.loads(capsys.readouterr().out)
+    assert listened["result"] == report["result"]
+    assert listened["verified"] == json.loads(json.dumps(report["verified"]))

@@ -126,10 +126,12 @@ class DriveClient:
         stop = threading.Event()
 
         def beat() -> None:
-            while not stop.wait(period_s):
+            while True:  # the first beat at once: the drive's watchdog starts with it
                 # a full queue or a closing bus: the next beat tries again
                 with contextlib.suppress(can.CanError, RuntimeError):
                     self.network.send_message(0x700 + self.host_node_id, [5])
+                if stop.wait(period_s):
+                    return
 
         thread = threading.Thread(target=beat, name="host-heartbeat", daemon=True)
         thread.start()

@@ -170,6 +170,20 @@ def plan_tuning(
     return TuningPlan(f, G, coherence, H, lead, choice, hf, result, before_L, before)
 
 
+MAX_PRBS_BITS = 14  # 0.24 Hz resolution, 4 s periods
+
+
+def resolution_bits(plan: TuningPlan, bits: int) -> int:
+    """PRBS bits whose frequency resolution is about a tenth of the lowest resonance found (or `bits`)."""
+    if plan.lead is None:
+        return bits
+    wanted_hz = plan.lead.fZ / 10
+    needed = bits
+    while needed < MAX_PRBS_BITS and 1 / (((1 << needed) - 1) * TS_V) > wanted_hz:
+        needed += 1
+    return needed
+
+
 def looks_stable(L: np.ndarray, metrics: LoopMetrics) -> bool:
     """Positive gain and phase margins; a loop that never reaches 0 dB on the grid (a low measuring
     gain: its crossover lies below the lowest bin, where an integrating plant has -90 deg) has no phase

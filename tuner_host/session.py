@@ -53,6 +53,7 @@ from .procedure import (
     judge_verification,
     looks_stable,
     plan_tuning,
+    resolution_bits,
     set_report_result,
     step_from_frames,
 )
@@ -210,8 +211,8 @@ class TuningSession:
         self.progress("connect", 0.0)
         c.wait_for_node()
         identity = c.check_identity()
+        c.arm_watchdog(o.watchdog_ms)  # then the heartbeat: the drive's watchdog starts with its first beat
         c.start_heartbeat(0.05)
-        c.arm_watchdog(o.watchdog_ms)
         c.set_operational()
         c.open_session()
         self._session_open = True
@@ -237,6 +238,17 @@ class TuningSession:
         # 3. filter, 4. PI
         self.progress("fit", 0.0)
         plan = plan_tuning(measurement, kp_meas, motor, o.peaking_db, self.state.backup)
+        needed = resolution_bits(plan, bits)
+        if needed > bits:
+            # the lowest resonance needs a finer frequency grid (about a tenth of its frequency)
+            self.state.messages.append(
+                f"lowest resonance near {plan.lead.fZ:.1f} Hz: measuring again with {needed}-bit PRBS "
+                f"({4000 / ((1 << needed) - 1):.2f} Hz resolution)"
+            )
+            bits = needed
+            capture = self._capture("open_loop", amplitude, bits, periods=o.periods)
+            measurement = estimate(capture)
+            plan = plan_tuning(measurement, kp_meas, motor, o.peaking_db, self.state.backup)
         self.state.messages.append(f"filter choice: {plan.choice.order} ({plan.choice.reason})")
         if plan.hf_filter is not None:
             self.state.messages.append(f"added a {plan.hf_filter.type} for a high-frequency resonance")
