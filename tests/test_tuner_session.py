@@ -12,6 +12,7 @@ import sys
 import threading
 import time
 import uuid
+from contextlib import contextmanager
 from pathlib import Path
 
 import can
@@ -231,65 +232,57 @@ def test_rollback_on_lost_samples(tmp_path, monkeypatch):
     assert_restored(firmware, original)
 
 
-# ---------------------------------------------------------------------------------------------- SIGKILL
+# ---------------------------------------------------------------------------------------------- processes
+ENV = {**os.environ, "PYTHONUNBUFFERED": "1"}
+
+
 def _free_port() -> int:
     with socket.socket() as s:
         s.bind(("127.0.0.1", 0))
         return s.getsockname()[1]
 
 
-def test_host_killed_mid_session_leaves_the_original_parameters(tmp_path):
-    """Three processes on a python-can-remote hub (127.0.0.1): the emulated drive, the tuner, and this
-    test as an observer. The tuner is killed with SIGKILL during its measurement: the drive's watchdog
-    restores its session snapshot and disables it."""
+@contextmanager
+def hub_and_drive(tmp_path: Path):
+    """A python-can-remote hub on 127.0.0.1 and `drive-emulator run` on it, as two processes;
+    yields the hub's URL. Both are stopped with SIGINT (then killed) at the end."""
     port = _free_port()
     url = f"ws://127.0.0.1:{port}/"
-    env = {**os.environ, "PYTHONUNBUFFERED": "1"}
+    hub_cmd = ["-m", "can_remote", "-i", "virtual", "-c", f"hub{port}", "-H", "127.0.0.1", "-p", str(port)]
+    drive_cmd = ["-m", "drive_emulator", "run", "--interface", "remote", "--channel", url]
     procs = []
     try:
-        hub = subprocess.Popen(
-            [
-                sys.executable,
-                "-m",
-                "can_remote",
-                "-i",
-                "virtual",
-                "-c",
-                f"hub{port}",
-                "-H",
-                "127.0.0.1",
-                "-p",
-                str(port),
-            ],
-            stdout=subprocess.DEVNULL,
-            stderr=subprocess.DEVNULL,
-            env=env,
+        procs.append(
+            subprocess.Popen(
+                [sys.executable, *hub_cmd], stdout=subprocess.DEVNULL, stderr=subprocess.DEVNULL, env=ENV
+            )
         )
-        procs.append(hub)
         time.sleep(1.5)
         drive = subprocess.Popen(
-            [
-                sys.executable,
-                "-m",
-                "drive_emulator",
-                "run",
-                "--interface",
-                "remote",
-                "--channel",
-                url,
-                "--pacing",
-                "realtime",
-                "--param-file",
-                str(tmp_path / "p.json"),
-            ],
+            [sys.executable, *drive_cmd, "--param-file", str(tmp_path / "p.json")],
             stdout=subprocess.DEVNULL,
             stderr=subprocess.PIPE,
             text=True,
-            env=env,
+            env=ENV,
         )
         procs.append(drive)
         time.sleep(3.0)
         assert drive.poll() is None, drive.stderr.read()
+        yield url
+    finally:
+        for proc in reversed(procs):
+            proc.send_signal(signal.SIGINT)
+            try:
+                proc.wait(10)
+            except subprocess.TimeoutExpired:
+                proc.kill()
+
+
+def test_host_killed_mid_session_leaves_the_original_parameters(tmp_path):
+    """Three processes on a python-can-remote hub (127.0.0.1): the emulated drive, the tuner, and this
+    test as an observer. The tuner is killed with SIGKILL during its measurement: the drive's watchdog
+    restores its session snapshot and disables it."""
+    with hub_and_drive(tmp_path) as url:
         network = canopen.Network()
         network.connect(interface="remote", channel=url)
         observer = DriveClient(network, 1, host_node_id=0x7E)
@@ -300,9 +293,8 @@ def test_host_killed_mid_session_leaves_the_original_parameters(tmp_path):
                 [sys.executable, "-m", "tuner_host", "tune", "--interface", "remote", "--channel", url],
                 stdout=subprocess.DEVNULL,
                 stderr=subprocess.DEVNULL,
-                env=env,
+                env=ENV,
             )
-            procs.append(tuner)
             # Kill it once its measurement streams (its session is open, the measuring gains are in).
             # The observer only listens meanwhile: two SDO clients on one server channel would mix up
             # their transfers.
@@ -313,8 +305,7 @@ def test_host_killed_mid_session_leaves_the_original_parameters(tmp_path):
             tuner.send_signal(signal.SIGKILL)
             tuner.wait(10)
             assert _wait(lambda: observer.status().state == "fault", 5.0)
-            status = observer.status()
-            assert status.faults == ("host_heartbeat_lost",)
+            assert observer.status().faults == ("host_heartbeat_lost",)
             assert not observer.excitation_running()
             assert not observer.session_open()
             now = observer.read_all()
@@ -322,14 +313,42 @@ def test_host_killed_mid_session_leaves_the_original_parameters(tmp_path):
         finally:
             observer.close()
             network.disconnect()
-    finally:
-        for proc in reversed(procs):
-            if proc.poll() is None:
-                proc.send_signal(signal.SIGINT)
-                try:
-                    proc.wait(10)
-                except subprocess.TimeoutExpired:
-                    proc.kill()
+
+
+def test_three_processes_on_the_hub(tmp_path):
+    """`make hub`, `drive-emulator run` and `servo-tune tune` as three processes over python-can-remote
+    on 127.0.0.1 (the cross-process bus for machines without vcan); the tuner's log replays offline to
+    the same result."""
+    with hub_and_drive(tmp_path) as url:
+        tuner = subprocess.run(
+            [
+                sys.executable,
+                "-m",
+                "tuner_host",
+                "tune",
+                "--interface",
+                "remote",
+                "--channel",
+                url,
+                "--report",
+                str(tmp_path / "report"),
+                "--json",
+            ],
+            capture_output=True,
+            text=True,
+            timeout=180,
+            env=ENV,
+        )
+    assert tuner.returncode == 0, tuner.stderr
+    report = json.loads(tuner.stdout)
+    assert report["outcome"] == "tuned"
+    assert abs(report["verified"]["peaking_db"] - 1.0) <= 0.5
+    from tuner_host.cli import analyse_frames
+    from tuner_host.logfile import read_log
+    from tuner_host.replay import Frames
+
+    replayed = analyse_frames(Frames.from_log(read_log(tmp_path / "report" / "session.log")), 1, 1.0, {})[0]
+    assert replayed["result"] == report["result"]
 
 
 def _wait(predicate, timeout_s: float) -> bool:
@@ -377,91 +396,3 @@ def test_cli_demo_json_and_errors(tmp_path, capsys):
     assert "no node 1 on the bus" in capsys.readouterr().err
     assert main(["tune", "--interface", "no-such-interface", "--channel", "x"]) == 2
     assert "cannot open CAN interface 'no-such-interface'" in capsys.readouterr().err
-
-
-def test_three_processes_on_the_hub(tmp_path):
-    """`make hub`, `drive-emulator run` and `servo-tune tune` as three processes over python-can-remote
-    on 127.0.0.1 (the cross-process bus for machines without vcan); the tuner's log replays offline to
-    the same result."""
-    port = _free_port()
-    url = f"ws://127.0.0.1:{port}/"
-    env = {**os.environ, "PYTHONUNBUFFERED": "1"}
-    procs = []
-    try:
-        procs.append(
-            subprocess.Popen(
-                [
-                    sys.executable,
-                    "-m",
-                    "can_remote",
-                    "-i",
-                    "virtual",
-                    "-c",
-                    f"hub{port}",
-                    "-H",
-                    "127.0.0.1",
-                    "-p",
-                    str(port),
-                ],
-                stdout=subprocess.DEVNULL,
-                stderr=subprocess.DEVNULL,
-                env=env,
-            )
-        )
-        time.sleep(1.5)
-        procs.append(
-            subprocess.Popen(
-                [
-                    sys.executable,
-                    "-m",
-                    "drive_emulator",
-                    "run",
-                    "--interface",
-                    "remote",
-                    "--channel",
-                    url,
-                    "--param-file",
-                    str(tmp_path / "p.json"),
-                ],
-                stdout=subprocess.DEVNULL,
-                stderr=subprocess.DEVNULL,
-                env=env,
-            )
-        )
-        time.sleep(3.0)
-        tuner = subprocess.run(
-            [
-                sys.executable,
-                "-m",
-                "tuner_host",
-                "tune",
-                "--interface",
-                "remote",
-                "--channel",
-                url,
-                "--report",
-                str(tmp_path / "report"),
-                "--json",
-            ],
-            capture_output=True,
-            text=True,
-            timeout=180,
-            env=env,
-        )
-        assert tuner.returncode == 0, tuner.stderr
-        report = json.loads(tuner.stdout)
-        assert report["outcome"] == "tuned"
-        assert abs(report["verified"]["peaking_db"] - 1.0) <= 0.5
-    finally:
-        for proc in reversed(procs):
-            proc.send_signal(signal.SIGINT)
-            try:
-                proc.wait(10)
-            except subprocess.TimeoutExpired:
-                proc.kill()
-    from tuner_host.cli import analyse_frames
-    from tuner_host.logfile import read_log
-    from tuner_host.replay import Frames
-
-    replayed = analyse_frames(Frames.from_log(read_log(tmp_path / "report" / "session.log")), 1, 1.0, {})[0]
-    assert replayed["result"] == report["result"]

@@ -15,6 +15,9 @@
 #   SOCKETCAN_CACHE         kernel cache (default <project>/.cache/socketcan)
 #   SOCKETCAN_OUT           run folder (default <project>/out/socketcan/<timestamp>)
 #   SOCKETCAN_KERNEL_PKG    a specific linux-image-6.1.0-N-amd64 instead of the newest
+#   SOCKETCAN_CPU           QEMU -cpu model (default max)
+#   SOCKETCAN_APPEND        extra guest kernel arguments
+#   SOCKETCAN_GUEST_SCRIPT  run this (an absolute path on the host) in the guest instead of guest-test.sh
 # Needs root for apt-get (only when a tool or the kernel is missing) and no network but the package
 # registry: the VM has no network device at all.
 set -euo pipefail
@@ -180,17 +183,18 @@ say "numba cache ready in $(awk -v a="$t_prewarm" -v b="$(date +%s.%N)" 'BEGIN {
     printf 'SC_PACING=%q\n' "$PACING"
     printf 'SC_TUNE_TIMEOUT=%q\n' "$TUNE_TIMEOUT"
     printf 'SC_NUMBA_CACHE=%q\n' "$NUMBA_CACHE"
+    printf 'SC_GUEST_SCRIPT=%q\n' "${SOCKETCAN_GUEST_SCRIPT:-$HERE/guest-test.sh}"
 } > "$OUT/guest.env"
 
 say "booting $(cat "$KDIR/release") under QEMU TCG (limit ${VM_TIMEOUT} s); run folder $OUT"
 t_start=$(date +%s.%N)
 set +e
 timeout -k 10 "$VM_TIMEOUT" qemu-system-x86_64 \
-    -accel tcg -cpu max -smp 2 -m 2048 \
+    -accel tcg -cpu "${SOCKETCAN_CPU:-max}" -smp 2 -m 2048 \
     -nodefaults -no-user-config -nographic -no-reboot -monitor none -nic none \
     -serial "file:$OUT/console.log" \
     -kernel "$KDIR/vmlinuz" -initrd "$OUT/initramfs.cpio.gz" \
-    -append "console=ttyS0 panic=-1 loglevel=4 rdinit=/init" \
+    -append "console=ttyS0 panic=-1 loglevel=4 rdinit=/init ${SOCKETCAN_APPEND:-}" \
     -virtfs local,path=/,mount_tag=hostroot,security_model=none,readonly=on,multidevs=remap \
     -virtfs "local,path=$OUT,mount_tag=results,security_model=none,multidevs=remap" \
     < /dev/null > "$OUT/qemu.out" 2> "$OUT/qemu.err"
