@@ -13,7 +13,7 @@ from dataclasses import dataclass
 import numpy as np
 
 from drive_emulator.excitation import ExcitationSpec, excited_bins
-from drive_emulator.filters import FILTER_FIELDS, FilterSpec
+from drive_emulator.filters import FIELDS_USED, FILTER_FIELDS, FilterSpec
 from drive_emulator.model import LoopMetrics, loop_metrics
 from drive_emulator.response import step_metrics
 from drive_emulator.timing import TS_V
@@ -248,14 +248,8 @@ def complex_json(z: np.ndarray) -> dict:
 
 
 def filter_json(spec: FilterSpec) -> dict:
-    fields = {
-        "lag1": ("fZ", "fP"),
-        "lag2": ("fZ", "fP", "DZ", "DP"),
-        "notch": ("fN", "Dz", "Dp"),
-        "lowpass1": ("fP",),
-        "lowpass2": ("fP", "DP"),
-    }[spec.type]
-    return {"type": spec.type, **{name: float(getattr(spec, name)) for name in fields}}
+    """A filter as report.json shows it: its type and the fields that type uses."""
+    return {"type": spec.type, **{name: float(getattr(spec, name)) for name in FIELDS_USED[spec.type]}}
 
 
 def build_report_skeleton(

@@ -29,6 +29,8 @@ matplotlib.use("Agg")
 import matplotlib.pyplot as plt  # noqa: E402
 from rich.table import Table  # noqa: E402
 
+from drive_emulator.filters import FIELDS_USED  # noqa: E402
+
 __all__ = [
     "METRICS",
     "PLOT_NAMES",
@@ -70,15 +72,6 @@ STEP_METRICS: tuple[tuple[str, str, str, float, str], ...] = (
     ("rise_time_s", "Rise time (10-90 %)", "{:.2f}", 1e3, "ms"),
     ("settling_time_s", "Settling time", "{:.2f}", 1e3, "ms"),
 )
-# Which fields each filter type uses (drive-model.md, "Current setpoint filters")
-FILTER_FIELDS_USED: dict[str, tuple[str, ...]] = {
-    "off": (),
-    "lag1": ("fZ", "fP"),
-    "lag2": ("fZ", "fP", "DZ", "DP"),
-    "notch": ("fN", "Dz", "Dp"),
-    "lowpass1": ("fP",),
-    "lowpass2": ("fP", "DP"),
-}
 MISSING = "—"
 
 COLORS = {"before": "tab:gray", "predicted": "tab:blue", "verified": "tab:red"}
@@ -264,7 +257,7 @@ def _filters_from_params(params: Mapping[str, Any] | None) -> list[dict]:
         if not kind or kind == "off":
             continue
         entry = {"type": kind}
-        for field in FILTER_FIELDS_USED.get(kind, ()):
+        for field in FIELDS_USED.get(kind, ()):
             entry[field] = params.get(f"{slot}.{field}")
         out.append(entry)
     return out
@@ -281,7 +274,7 @@ def _param(params: Mapping[str, Any] | None, name: str) -> Any:
 
 def _filter_text(f: Mapping[str, Any]) -> str:
     kind = str(f.get("type", "?"))
-    fields = FILTER_FIELDS_USED.get(kind) or tuple(k for k in f if k != "type")
+    fields = FIELDS_USED.get(kind) or tuple(k for k in f if k != "type")
     parts = [kind]
     for field in fields:
         unit = "Hz" if field.startswith("f") else ""
@@ -716,7 +709,7 @@ def _html_sections(report: Mapping[str, Any]) -> list[str]:
     frows = []
     for i, f in enumerate(result.get("filters") or [], start=1):
         kind = str(f.get("type", "?"))
-        fields = FILTER_FIELDS_USED.get(kind) or tuple(k for k in f if k != "type")
+        fields = FIELDS_USED.get(kind) or tuple(k for k in f if k != "type")
         text = ", ".join(
             f"{k} = {_fmt(f.get(k), '{:.4g}', 'Hz' if k.startswith('f') else '')}" for k in fields
         )
