@@ -20,6 +20,9 @@ if [ -n "${SC_NUMBA_CACHE:-}" ] && [ -d "$SC_NUMBA_CACHE" ]; then
     cp -a "$SC_NUMBA_CACHE/." "$NUMBA_CACHE_DIR/"
     export NUMBA_CPU_NAME=generic
 fi
+if [ -n "${SC_MPL_CACHE:-}" ] && [ -d "$SC_MPL_CACHE" ]; then
+    cp -a "$SC_MPL_CACHE/." "$MPLCONFIGDIR/"
+fi
 
 uptime_s() { cut -d' ' -f1 /proc/uptime; }
 log() { echo "guest-test: [$(uptime_s) s] $*" | tee -a "$R/guest.log"; }

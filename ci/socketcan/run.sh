@@ -31,6 +31,7 @@ CACHE=${SOCKETCAN_CACHE:-$ROOT/.cache/socketcan}
 OUT=${SOCKETCAN_OUT:-$ROOT/out/socketcan/$(date +%Y%m%d-%H%M%S)}
 PY=$ROOT/.venv/bin/python
 NUMBA_CACHE=$CACHE/numba-generic
+MPL_CACHE=$CACHE/matplotlib
 # insmod order (each after what it depends on). can-bcm: python-can's send_periodic (canopen's heartbeat
 # producer) opens a CAN_BCM socket, EPROTONOSUPPORT without it. can-dev is not needed by vcan.
 MODULES="virtio_ring virtio virtio_pci_modern_dev virtio_pci_legacy_dev virtio_pci netfs fscache 9pnet
@@ -167,6 +168,10 @@ prewarm_numba() {
     kill -INT "$pid" 2> /dev/null || true
     wait "$pid" || true
     grep -q "Ctrl-C stops" "$log" || die "the emulator did not start on the host's virtual bus (see $log)"
+    # matplotlib's font list (the report's plots): built once here, not in every guest's tmpfs
+    mkdir -p "$MPL_CACHE"
+    MPLCONFIGDIR=$MPL_CACHE MPLBACKEND=Agg "$PY" -c "import matplotlib.font_manager" 2>> "$log" \
+        || die "matplotlib's font cache (see $log)"
 }
 
 # ------------------------------------------------------------------------------------------- the run
@@ -177,12 +182,13 @@ ensure_kernel
 build_initramfs
 t_prewarm=$(date +%s.%N)
 prewarm_numba
-say "numba cache ready in $(awk -v a="$t_prewarm" -v b="$(date +%s.%N)" 'BEGIN { printf "%.1f", b - a }') s"
+say "numba and matplotlib caches ready in $(awk -v a="$t_prewarm" -v b="$(date +%s.%N)" 'BEGIN { printf "%.1f", b - a }') s"
 {
     printf 'SC_PROJECT=%q\n' "$ROOT"
     printf 'SC_PACING=%q\n' "$PACING"
     printf 'SC_TUNE_TIMEOUT=%q\n' "$TUNE_TIMEOUT"
     printf 'SC_NUMBA_CACHE=%q\n' "$NUMBA_CACHE"
+    printf 'SC_MPL_CACHE=%q\n' "$MPL_CACHE"
     printf 'SC_GUEST_SCRIPT=%q\n' "${SOCKETCAN_GUEST_SCRIPT:-$HERE/guest-test.sh}"
 } > "$OUT/guest.env"
 
