@@ -396,3 +396,39 @@ def test_cli_demo_json_and_errors(tmp_path, capsys):
     assert "no node 1 on the bus" in capsys.readouterr().err
     assert main(["tune", "--interface", "no-such-interface", "--channel", "x"]) == 2
     assert "cannot open CAN interface 'no-such-interface'" in capsys.readouterr().err
+
+
+def test_params_commands(tmp_path, capsys):
+    """params get / set / dump / load / save / restore against the emulated drive."""
+    from tuner_host.cli import main
+
+    # the CLI opens its own network on the drive's channel
+    channel = f"params-{uuid.uuid4().hex}"
+    drive_bus = can.Bus(interface="virtual", channel=channel, receive_own_messages=False)
+    from drive_emulator.emulator import DriveEmulator
+
+    drive = DriveEmulator.from_plant_file(PLANTS / "montech-belt.toml", 1, tmp_path / "stored.json")
+    drive.start(drive_bus, pacing="realtime")
+    bus = ["--interface", "virtual", "--channel", channel]
+    try:
+        assert main(["params", "set", "velocity_loop.Kp=0.07", "filter1.type=lag1", *bus]) == 0
+        assert drive.firmware.get("velocity_loop.Kp") == pytest.approx(0.07)
+        assert drive.firmware.get("filter1.type") == "lag1"
+        assert main(["params", "get", "velocity_loop.Kp", "filter1.type", *bus]) == 0
+        out = capsys.readouterr().out
+        assert "velocity_loop.Kp = 0.07" in out and "filter1.type = lag1" in out
+        assert main(["params", "dump", "--file", str(tmp_path / "dump.json"), *bus]) == 0
+        assert main(["params", "set", "velocity_loop.Kp=1000", *bus]) == 2  # refused, with the reason
+        assert "out of range" in capsys.readouterr().err
+        assert main(["params", "set", "velocity_loop.Kp=0.02", *bus]) == 0
+        assert main(["params", "load", "--file", str(tmp_path / "dump.json"), *bus]) == 0
+        assert drive.firmware.get("velocity_loop.Kp") == pytest.approx(0.07)
+        assert main(["params", "save", *bus]) == 0
+        assert json.loads((tmp_path / "stored.json").read_text())["parameters"][
+            "velocity_loop.Kp"
+        ] == pytest.approx(0.07)
+        assert main(["params", "restore", *bus]) == 0
+        assert drive.firmware.get("velocity_loop.Kp") == 0.05
+    finally:
+        drive.stop()
+        drive_bus.shutdown()

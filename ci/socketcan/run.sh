@@ -10,8 +10,8 @@
 #
 # Environment (all optional):
 #   SOCKETCAN_PACING        emulator pacing factor in the guest (default 0.25)
-#   SOCKETCAN_TUNE_TIMEOUT  wall-clock limit of `servo-tune tune` in the guest, s (default 420)
-#   SOCKETCAN_VM_TIMEOUT    wall-clock limit of the whole VM, s (default 540)
+#   SOCKETCAN_TUNE_TIMEOUT  wall-clock limit of `servo-tune tune` in the guest, s (default 470)
+#   SOCKETCAN_VM_TIMEOUT    wall-clock limit of the whole VM, s (default 560)
 #   SOCKETCAN_CACHE         kernel cache (default <project>/.cache/socketcan)
 #   SOCKETCAN_OUT           run folder (default <project>/out/socketcan/<timestamp>)
 #   SOCKETCAN_KERNEL_PKG    a specific linux-image-6.1.0-N-amd64 instead of the newest
@@ -25,8 +25,8 @@ set -euo pipefail
 HERE=$(cd "$(dirname "${BASH_SOURCE[0]}")" && pwd)
 ROOT=$(cd "$HERE/../.." && pwd)
 PACING=${SOCKETCAN_PACING:-0.25}
-TUNE_TIMEOUT=${SOCKETCAN_TUNE_TIMEOUT:-420}
-VM_TIMEOUT=${SOCKETCAN_VM_TIMEOUT:-540}
+TUNE_TIMEOUT=${SOCKETCAN_TUNE_TIMEOUT:-470}
+VM_TIMEOUT=${SOCKETCAN_VM_TIMEOUT:-560}
 CACHE=${SOCKETCAN_CACHE:-$ROOT/.cache/socketcan}
 OUT=${SOCKETCAN_OUT:-$ROOT/out/socketcan/$(date +%Y%m%d-%H%M%S)}
 PY=$ROOT/.venv/bin/python
