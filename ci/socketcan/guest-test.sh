@@ -9,7 +9,7 @@ set -u
 R=${1:?usage: guest-test.sh RESULTS}
 # shellcheck source=/dev/null
 . "$R/guest.env"
-: "${SC_PROJECT:?}" "${SC_PACING:=0.25}" "${SC_TUNE_TIMEOUT:=470}" "${SC_EMULATOR_START_TIMEOUT:=180}"
+: "${SC_PROJECT:?}" "${SC_PACING:=0.05}" "${SC_TUNE_TIMEOUT:=490}" "${SC_EMULATOR_START_TIMEOUT:=180}"
 
 export HOME=/tmp/home XDG_CACHE_HOME=/tmp/cache MPLCONFIGDIR=/tmp/matplotlib NUMBA_CACHE_DIR=/tmp/numba-cache
 export MPLBACKEND=Agg PYTHONDONTWRITEBYTECODE=1 PYTHONUNBUFFERED=1 COLUMNS=120

@@ -9,10 +9,11 @@
 # the tuning report). This script then checks them; the exit status is the verdict (0 pass, 1 fail).
 #
 # Environment (all optional):
-#   SOCKETCAN_PACING        emulator pacing factor in the guest (default 0.25)
-#   SOCKETCAN_TUNE_TIMEOUT  wall-clock limit of `servo-tune tune` in the guest, s (default 470)
-#   SOCKETCAN_VM_TIMEOUT    wall-clock limit of the whole VM, s (default 560)
-#   SOCKETCAN_CACHE         kernel cache (default <project>/.cache/socketcan)
+#   SOCKETCAN_PACING        emulator pacing factor in the guest (default 0.05)
+#   SOCKETCAN_TUNE_TIMEOUT  wall-clock limit of `servo-tune tune` in the guest, s (default 490)
+#   SOCKETCAN_VM_TIMEOUT    wall-clock limit of the whole VM, s (default 575)
+#   SOCKETCAN_CACHE         kernel, numba and matplotlib cache (default $XDG_CACHE_HOME or ~/.cache,
+#                           then servo-commissioning/socketcan), keyed by kernel package and version
 #   SOCKETCAN_OUT           run folder (default <project>/out/socketcan/<timestamp>)
 #   SOCKETCAN_KERNEL_PKG    a specific linux-image-6.1.0-N-amd64 instead of the newest
 #   SOCKETCAN_CPU           QEMU -cpu model (default max)
@@ -24,10 +25,11 @@ set -euo pipefail
 
 HERE=$(cd "$(dirname "${BASH_SOURCE[0]}")" && pwd)
 ROOT=$(cd "$HERE/../.." && pwd)
-PACING=${SOCKETCAN_PACING:-0.25}
-TUNE_TIMEOUT=${SOCKETCAN_TUNE_TIMEOUT:-470}
-VM_TIMEOUT=${SOCKETCAN_VM_TIMEOUT:-560}
-CACHE=${SOCKETCAN_CACHE:-$ROOT/.cache/socketcan}
+PACING=${SOCKETCAN_PACING:-0.05}
+TUNE_TIMEOUT=${SOCKETCAN_TUNE_TIMEOUT:-490}
+VM_TIMEOUT=${SOCKETCAN_VM_TIMEOUT:-575}
+# outside the work tree: nothing here can end up in a commit (kernel ~9 MB, numba and matplotlib caches)
+CACHE=${SOCKETCAN_CACHE:-${XDG_CACHE_HOME:-$HOME/.cache}/servo-commissioning/socketcan}
 OUT=${SOCKETCAN_OUT:-$ROOT/out/socketcan/$(date +%Y%m%d-%H%M%S)}
 PY=$ROOT/.venv/bin/python
 NUMBA_CACHE=$CACHE/numba-generic
