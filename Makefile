@@ -4,7 +4,7 @@ VENV := .venv
 PY := $(VENV)/bin/python
 STAMP := $(VENV)/.installed
 
-.PHONY: demo test bench lint clean hub vcan
+.PHONY: demo test test-socketcan bench lint clean hub vcan
 
 $(STAMP): pyproject.toml
 	$(PYTHON) -m venv $(VENV)
@@ -17,6 +17,10 @@ demo: $(STAMP)
 
 test: $(STAMP)
 	$(PY) -m pytest -q
+
+# emulator, tuner and candump on a real vcan0 inside a QEMU VM (needs root; about 7 minutes)
+test-socketcan: $(STAMP)
+	ci/socketcan/run.sh
 
 bench: $(STAMP)
 	$(PY) -m benchmarks.run

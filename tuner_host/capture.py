@@ -85,15 +85,18 @@ class StreamCapture(can.Listener):
             return np.zeros((0, 8), dtype=np.uint8)
         return np.frombuffer(b"".join(frames), dtype=np.uint8).reshape(-1, 8)
 
-    def wait_for_tick(self, tick: int, timeout_s: float) -> bool:
-        """Block until a frame of tick >= `tick` arrived (or `timeout_s` passed)."""
-        deadline = time.monotonic() + timeout_s
+    def wait_for_tick(self, tick: int, stall_s: float) -> bool:
+        """Block until a frame of tick >= `tick` arrived; False when the stream stalled: no frame for
+        `stall_s` (a drive in real time, scaled or free-running keeps streaming; only a dead link stops)."""
         with self._lock:
+            last_count, last_change = len(self._frames), time.monotonic()
             while self._latest() < tick:
-                remaining = deadline - time.monotonic()
+                if len(self._frames) != last_count:
+                    last_count, last_change = len(self._frames), time.monotonic()
+                remaining = last_change + stall_s - time.monotonic()
                 if remaining <= 0:
                     return False
-                self._arrived.wait(remaining)
+                self._arrived.wait(min(remaining, 0.5))
             return True
 
 

@@ -29,6 +29,7 @@ DEFAULT_EDS = Path(__file__).resolve().parent.parent / "dbc" / "servostar-emu.ed
 CIA402_SERVO_DEVICE_TYPE = 0x00020192
 PARAMETER_INDICES = range(0x2000, 0x2100)  # the parameter table's records
 HOST_NODE_ID = 0x7F
+SDO_RESPONSE_TIMEOUT_S = 1.0  # canopen's default is 0.3 s
 SIGNATURE_SAVE = 0x65766173
 SIGNATURE_LOAD = 0x64616F6C
 EXCITATION_END_REASONS = ("none", "complete", "max_duration", "limit", "stopped")
@@ -72,6 +73,8 @@ class DriveClient:
         self.node_id = node_id
         self.host_node_id = host_node_id
         self.node = canopen.BaseNode402(node_id, str(eds))
+        # a busy bus (the 4 kHz stream) can queue an SDO answer behind many frames on a slow host
+        self.node.sdo.RESPONSE_TIMEOUT = SDO_RESPONSE_TIMEOUT_S
         network.add_node(self.node)
         self._heartbeat_task = None
         self._seen = threading.Event()

@@ -61,6 +61,7 @@ from .procedure import (
 # excitation amplitudes exactly representable in REAL32, so host and drive agree
 AMPLITUDE_QUANTUM = 1.0 / 64.0
 START_AMPLITUDE_QUANTA = 20  # first ranging amplitude, in quanta of the velocity estimate
+STREAM_STALL_S = 10.0  # no stream frame for this long during a measurement: the link is dead
 MIN_AMPLITUDE_QUANTA = 400  # the measurement amplitude floor, in quanta of the velocity estimate
 
 
@@ -104,7 +105,7 @@ class TuneOptions:
     prbs_bits: int = 11
     periods: int = 4
     max_lost_share: float = 0.05
-    watchdog_ms: int = 500
+    watchdog_ms: int = 1000
     measure_crossover_hz: float = 20.0
     step_size_rad_s: float = 5.0
     plant_name: str | None = None
@@ -170,6 +171,7 @@ class TuningSession:
         self._tick_start = 0
         self._drive_ticks_used = 0
         self._report: dict | None = None
+        self._committed = False
 
     # ------------------------------------------------------------------ top level
     def run(self) -> dict:
@@ -371,8 +373,7 @@ class TuningSession:
         self.capture.anchor(stream_start)
         start_tick = c.start_excitation()
         end_tick = start_tick + (periods + 1) * n
-        deadline_s = (end_tick - stream_start) * TS_V * 20 + 10.0  # generous: a real drive runs in real time
-        done = self.capture.wait_for_tick(end_tick, deadline_s)
+        done = self.capture.wait_for_tick(end_tick, STREAM_STALL_S)
         running = c.excitation_running()
         reason = c.excitation_end_reason() if not running else "none"
         c.stop_excitation()
@@ -382,7 +383,7 @@ class TuningSession:
         if status.state == "fault":
             raise TuningError(f"the drive faulted during the measurement: {', '.join(status.faults)}")
         if not done:
-            raise TuningError(f"timeout: the stream did not reach tick {end_tick} within {deadline_s:.0f} s")
+            raise TuningError(f"timeout: the stream stopped for {STREAM_STALL_S:g} s before tick {end_tick}")
         if reason != "none":
             raise _ExcitationEnded(reason)
         capture = capture_from_frames(frames, stream_start, start_tick, spec)
@@ -492,7 +493,7 @@ class TuningSession:
         self.capture.anchor(stream_start)
         size = c.set_velocity(size)  # the velocity the bus can carry, as a replay reads it
         settle_ticks = round(STEP_SETTLE_S / TS_V)
-        self.capture.wait_for_tick(stream_start + settle_ticks, 20.0)
+        self.capture.wait_for_tick(stream_start + settle_ticks, STREAM_STALL_S)
         c.set_velocity(0.0)
         c.configure_stream(False)
         step = step_from_frames(self.capture.stop(), stream_start, size, settle_ticks)
@@ -509,6 +510,7 @@ class TuningSession:
         c.disable()
         if commit:
             c.commit_session()
+            self._committed = True
         else:
             c.abort_session()
         self._session_open = False
@@ -516,9 +518,16 @@ class TuningSession:
         c.stop_heartbeat()
 
     def _rollback(self) -> str:
-        """Restore the backup, leave the drive disabled and not exciting; say what was done."""
+        """Restore the backup, leave the drive disabled and not exciting; say what was done.
+
+        After the commit the verified result stands: a failure while writing the report only stops."""
         c = self.client
         done = []
+        if self._committed:
+            with contextlib.suppress(Exception):
+                c.disable()
+            c.stop_heartbeat()
+            return "the verified tuning was already committed and stays; drive disabled"
         for action in (c.stop_excitation, lambda: c.configure_stream(False), c.disable):
             with contextlib.suppress(Exception):  # keep going: the next steps matter more
                 action()

@@ -267,11 +267,37 @@ fi
 [ "$stream" -gt 0 ] || fail "no stream frames (id $STREAM_ID) in session.log"
 [ "$drops" = 0 ] || fail "candump reported dropped frames: $(grep -m 3 DROPCOUNT "$OUT/session.log" | tr '\n' ';')"
 
-# ----- replay of the session log: `servo-tune replay` comes later -----------------------------------
-# TODO(replay): replay "$OUT/session.log" with `servo-tune replay` and compare it with report.json, e.g.
-#   "$ROOT/.venv/bin/servo-tune" replay "$OUT/session.log" ... > "$OUT/replay.json" 2> "$OUT/replay.err" \
-#       || fail "servo-tune replay exit code $?"
-# ----------------------------------------------------------------------------------------------------
+# ----- replay of the session log on the host: the same result and FRF as the live session ----------
+if [ -f "$OUT/session.log" ] && [ -s "$OUT/report.json" ]; then
+    if "$ROOT/.venv/bin/servo-tune" replay "$OUT/session.log" --node-id 1 --json \
+            > "$OUT/replay.json" 2> "$OUT/replay.err"; then
+        replay_verdict=$("$ROOT/.venv/bin/python" - "$OUT/report.json" "$OUT/replay.json" <<'PY'
+import json, math, sys
+live, replayed = (json.load(open(p)) for p in sys.argv[1:3])
+# The samples and FRF arrays must be identical bit for bit. The fit and the gains come from LAPACK-based
+# least squares, whose last bits depend on the CPU's kernels (the guest's emulated CPU is not the
+# host's): equal to 1e-9 relative. On one machine a replay gives the result bit for bit (tests).
+def close(a, b):
+    if isinstance(a, dict):
+        return a.keys() == b.keys() and all(close(a[k], b[k]) for k in a)
+    if isinstance(a, list):
+        return len(a) == len(b) and all(close(x, y) for x, y in zip(a, b))
+    if isinstance(a, float):
+        return math.isclose(a, b, rel_tol=1e-9, abs_tol=1e-12)
+    return a == b
+same = (live["measurement"]["L"] == replayed["measurement"]["L"]
+        and live["plant_frf"]["G"] == replayed["plant_frf"]["G"]
+        and close(live["result"], replayed["result"]))
+print("same" if same else f"differs: live {live['result']} replay {replayed['result']}")
+PY
+)
+        [ "$replay_verdict" = same ] || fail "the replay of session.log $replay_verdict"
+    else
+        fail "servo-tune replay exit code $? (see $OUT/replay.err)"
+    fi
+else
+    fail "no session.log or report.json to replay"
+fi
 
 # timings from the guest's uptime stamps (console.log, guest.log)
 stamp() { sed -n "s/.*\[\([0-9.]*\) s\] $1.*/\1/p" "$2" 2> /dev/null | head -n 1 || true; }
