@@ -13,9 +13,13 @@ import time
 import can
 import numpy as np
 
-from drive_emulator.stream import COUNTER_MODULO, STREAM_SCALE_VELOCITY, DecodedStream, decode_frames
-
-COB_VELOCITY_STREAM = 0x280
+from drive_emulator.stream import (
+    COB_VELOCITY_STREAM,
+    COUNTER_MODULO,
+    STREAM_SCALE_VELOCITY,
+    DecodedStream,
+    decode_frames,
+)
 
 
 class StreamCapture(can.Listener):

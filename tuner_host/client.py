@@ -203,16 +203,8 @@ class DriveClient:
 
     def motor_data(self) -> MotorData:
         """The drive's read-only motor and timing data: what a tool may know, nothing of the load."""
-        sdo = self.node.sdo
-        return MotorData(
-            J=float(sdo["motor"]["J"].raw),
-            kt=float(sdo["motor"]["kt"].raw),
-            R=float(sdo["motor"]["R"].raw),
-            L=float(sdo["motor"]["L"].raw),
-            i_max=float(sdo["motor"]["i_max"].raw),
-            encoder_counts=int(sdo["encoder"]["counts"].raw),
-            dc_bus_v=float(sdo["drive"]["dc_bus_v"].raw),
-            current_loop_hz=float(sdo["current_loop"]["bandwidth_hz"].raw),
+        return MotorData.from_parameters(
+            {name: self._variable(name).raw for name in MotorData.PARAMETER_NAMES}
         )
 
     def save(self) -> None:

@@ -70,6 +70,18 @@ class MotorData:
     dc_bus_v: float
     current_loop_hz: float
 
+    PARAMETER_NAMES = (
+        "motor.J",
+        "motor.kt",
+        "motor.R",
+        "motor.L",
+        "motor.i_max",
+        "encoder.counts",
+        "drive.dc_bus_v",
+        "current_loop.bandwidth_hz",
+    )
+    """The drive's read-only objects the data comes from (``from_parameters``)."""
+
     @classmethod
     def from_parameters(cls, values: Mapping[str, object]) -> MotorData:
         """From the drive's read-only objects, by their names (``motor.J``, ``encoder.counts``, ...)."""

@@ -23,6 +23,7 @@ from canopen.objectdictionary import ODRecord, ODVariable
 
 from drive_emulator.excitation import ExcitationSpec
 from drive_emulator.object_dictionary import velocity_from_bus
+from drive_emulator.stream import COB_VELOCITY_STREAM
 from drive_emulator.timing import TS_V
 
 from .client import DEFAULT_EDS, PARAMETER_INDICES, _choices
@@ -40,7 +41,7 @@ from .procedure import (
     step_from_frames,
 )
 
-SDO_REQUEST, SDO_RESPONSE, STREAM, HEARTBEAT = 0x600, 0x580, 0x280, 0x700
+SDO_REQUEST, SDO_RESPONSE = 0x600, 0x580
 SESSION_OPEN, SESSION_COMMIT, SESSION_ABORT = 1, 2, 3
 MANUFACTURER_INDICES = range(0x2000, 0x6000)
 
@@ -270,7 +271,7 @@ def split_sessions(frames: Frames, node_id: int, names: ObjectNames) -> list[Ses
     """Walk the node's transfers and stream frames and cut them into sessions."""
     transfers = sdo_transfers(frames, node_id)
     stream_positions = np.flatnonzero(
-        frames.valid & (frames.arbitration_id == STREAM + node_id) & (frames.dlc == 8)
+        frames.valid & (frames.arbitration_id == COB_VELOCITY_STREAM + node_id) & (frames.dlc == 8)
     )
     sessions: list[SessionLog] = []
     current: SessionLog | None = None
@@ -348,19 +349,6 @@ def _spec(settings: dict) -> ExcitationSpec:
     )
 
 
-def _motor(reads: dict) -> MotorData:
-    return MotorData(
-        J=float(reads["motor.J"]),
-        kt=float(reads["motor.kt"]),
-        R=float(reads["motor.R"]),
-        L=float(reads["motor.L"]),
-        i_max=float(reads["motor.i_max"]),
-        encoder_counts=int(reads["encoder.counts"]),
-        dc_bus_v=float(reads["drive.dc_bus_v"]),
-        current_loop_hz=float(reads["current_loop.bandwidth_hz"]),
-    )
-
-
 def _identity(reads: dict) -> dict:
     return {
         "device_type": int(reads.get("0x1000", 0)),
@@ -406,7 +394,7 @@ def replay_session(session: SessionLog, peaking_db: float = 1.0, max_lost_share:
     for m, c in [(m_open, c_open), *verifications]:
         if c.lost > max_lost_share * c.expected:
             messages.append(f"measurement at tick {m.start_tick}: {c.lost} of {c.expected} samples lost")
-    motor = _motor(session.reads)
+    motor = MotorData.from_parameters(session.reads)
     measurement = estimate(c_open)
     plan = plan_tuning(measurement, session.kp_measure, motor, peaking_db, session.backup)
     report = build_report_skeleton(
