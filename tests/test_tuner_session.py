@@ -158,7 +158,11 @@ def test_measured_G_with_velocity_noise(tmp_path):
     """With noise on the velocity estimate the excitation-instrument estimate stays within bounds."""
     plant = load_plant(PLANTS / "montech-belt.toml")
     noisy = dataclasses.replace(plant, drive=dataclasses.replace(plant.drive, velocity_noise=0.05))
-    report, _ = tune(noisy, tmp_path, dry_run=True, periods=8)
+    # At a bin of coherence 0.9 the phase error of an average over P periods has a standard deviation
+    # of about sqrt((1 - 0.9) / (2 P 0.9)) rad: 4.8 deg at 8 periods, so a few bins near the threshold
+    # broke 5 deg in about a third of the runs. 64 periods of a 10-bit PRBS (3.9 Hz resolution) bring it
+    # to 1.7 deg.
+    report, _ = tune(noisy, tmp_path, dry_run=True, periods=64, prbs_bits=10)
     f = np.array(report["plant_frf"]["freq_hz"])
     G = complex_from_json(report["plant_frf"]["G"])
     coherence = np.array(report["measurement"]["coherence"])
