@@ -30,7 +30,17 @@ from drive_emulator.plant import (
 )
 
 PLANTS_DIR = Path(__file__).resolve().parent.parent / "plants"
-SHIPPED = ("montech-belt", "rigid-motor", "two-mass-1to9", "three-mass-chain")
+SHIPPED = (
+    "montech-belt",
+    "rigid-motor",
+    "two-mass-1to9",
+    "three-mass-chain",
+    "two-mass-1to1-stiff",
+    "two-mass-1to48",
+    "two-mass-1to5-friction-backlash",
+    "stiff-1khz-resonance",
+)
+TWO_MASS = tuple(stem for stem in SHIPPED if stem not in ("rigid-motor", "three-mass-chain"))
 REL = 1e-6
 
 MOTOR = {"J": 1.5e-4, "kt": 0.9, "R": 2.0, "L": 6.0e-3, "i_max": 15.0}
@@ -192,9 +202,50 @@ def check_two_mass_against_model(plant: Plant) -> None:
 # ----------------------------------------------------------------------------------------------
 
 
-@pytest.mark.parametrize("stem", ["montech-belt", "two-mass-1to9"])
+@pytest.mark.parametrize("stem", TWO_MASS)
 def test_eqs_1_to_9_match_linear_model_for_shipped_plants(stem: str) -> None:
     check_two_mass_against_model(load_plant(PLANTS_DIR / f"{stem}.toml"))
+
+
+def _stated(path: Path, name: str) -> float:
+    """The value the file's header comment states for `name` (``name = ... = <value> Hz`` or ``name = v``)."""
+    import re
+
+    header = "\n".join(line for line in path.read_text().splitlines() if line.startswith("#"))
+    match = re.search(rf"\b{re.escape(name)} = (?:[^,=]*= )?([0-9]+(?:[.][0-9]+)?)", header)
+    assert match, f"{path.name} does not state {name}"
+    return float(match.group(1))
+
+
+@pytest.mark.parametrize("stem", TWO_MASS)
+def test_plant_file_header_states_its_resonances(stem: str) -> None:
+    # What each file says it models must be what the linear model computes (eqs. 1-2, 8-9).
+    path = PLANTS_DIR / f"{stem}.toml"
+    plant = load_plant(path)
+    ld = plant.loads[0]
+    ref = two_mass_parameters(plant.motor.J, ld.J, ld.c, ld.d)
+    assert _stated(path, "f_AR") == pytest.approx(ref.f_AR_hz, abs=0.06)
+    assert _stated(path, "f_R") == pytest.approx(ref.f_R_hz, abs=0.06)
+    assert _stated(path, "D_Z") == pytest.approx(ref.D_Z, abs=6e-4)
+    assert _stated(path, "D_P") == pytest.approx(ref.D_P, abs=6e-4)
+
+
+def test_new_plants_cover_the_suite() -> None:
+    # The suite of issue 7: 1:1 stiff, 1:48 with a wide gap, nonlinear 1:5, ~1 kHz resonance.
+    by_name = {stem: load_plant(PLANTS_DIR / f"{stem}.toml") for stem in TWO_MASS}
+
+    def params(stem: str):
+        p = by_name[stem]
+        return two_mass_parameters(p.motor.J, p.loads[0].J, p.loads[0].c, p.loads[0].d)
+
+    assert by_name["two-mass-1to1-stiff"].loads[0].J == pytest.approx(by_name["two-mass-1to1-stiff"].motor.J)
+    assert params("two-mass-1to48").ratio == pytest.approx(7.0, rel=1e-4)
+    assert params("two-mass-1to48").f_AR_hz < 20.0
+    nonlinear = by_name["two-mass-1to5-friction-backlash"]
+    assert not nonlinear.is_linear
+    assert nonlinear.loads[0].backlash > 0 and nonlinear.coulomb().min() > 0
+    assert 900.0 < params("stiff-1khz-resonance").f_R_hz < 1100.0
+    assert params("stiff-1khz-resonance").D_P < 0.02
 
 
 @settings(max_examples=60, deadline=None)
@@ -398,8 +449,8 @@ def test_shipped_plants_load(stem: str) -> None:
     plant = load_plant(path)
     assert plant.name == stem
     assert plant.source == str(path)
-    assert plant.is_linear
-    assert plant.motor == Motor(J=1.5e-4, kt=0.9, R=2.0, L=6.0e-3, i_max=15.0)
+    assert plant.is_linear == ("friction" not in stem)
+    assert dataclasses.replace(plant.motor, coulomb=0.0) == Motor(J=1.5e-4, kt=0.9, R=2.0, L=6.0e-3, i_max=15.0)
     assert plant.drive == DriveHardware(current_loop_hz=1200.0, encoder_counts=1048576, dc_bus_v=560.0)
     assert isinstance(plant.drive.encoder_counts, int)
     assert plant.inertias().shape == (plant.n_masses,)
