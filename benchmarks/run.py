@@ -1,16 +1,23 @@
-"""``make bench``: the emulator's speed figures. Prints a table and writes bench/results.json.
+"""``make bench``: the tuning suite and the speed figures. Prints tables, writes bench/results.json.
 
+- the tuning suite: every strategy (paper, optimal, inertia) on every plant of ``plants/`` through the
+  full session over the virtual bus, several sessions each (medians);
 - free-running real-time factor (drive s per wall s, one core, no CAN) on the default plant with all four
   filter slots active and PRBS excitation on; the median of several runs, and the ratio to a bare loop;
-- real-time pacing held for a while (default 60 s): tick-chunk overruns and start-lateness percentiles.
+- real-time pacing held for a while (default 60 s): tick-chunk overruns and start-lateness percentiles;
+- the 4 kHz CAN stream in real time, stream decoding (numpy and cantools), the host's FRF and fit time
+  for a 60 s capture, and the peak memory of a 10-minute real-time run (``benchmarks.perf``).
 """
 
 from __future__ import annotations
 
 import argparse
 import json
+import math
+import os
 import platform
 import statistics
+import threading
 import time
 from pathlib import Path
 
@@ -151,8 +158,23 @@ def can_stream(duration_s: float) -> dict:
     }
 
 
-def tuning_session(runs: int) -> dict:
-    """The demo session on the default plant (emulator free-running in this process, virtual bus)."""
+# The suite of plants (issue 7); the friction plant is measured at a velocity offset, and once more
+# at standstill to show what the nonlinearity does to the measurement.
+SUITE = (
+    ("rigid-motor", {}),
+    ("two-mass-1to1-stiff", {}),
+    ("two-mass-1to9", {}),
+    ("two-mass-1to48", {}),
+    ("montech-belt", {}),
+    ("three-mass-chain", {}),
+    ("two-mass-1to5-friction-backlash", {"velocity_offset": 20.0}),
+    ("stiff-1khz-resonance", {}),
+)
+STANDSTILL = ("two-mass-1to5-friction-backlash", {"velocity_offset": 0.0})
+
+
+def tuning_run(stem: str, strategy: str, options: dict) -> dict:
+    """One full session (emulator free-running in this process, virtual bus); the report or the failure."""
     import tempfile
     import uuid
 
@@ -161,41 +183,133 @@ def tuning_session(runs: int) -> dict:
 
     from drive_emulator.emulator import DriveEmulator
     from tuner_host.client import DriveClient
-    from tuner_host.session import TuneOptions, TuningSession
+    from tuner_host.session import TuneOptions, TuningError, TuningSession
 
-    rows = []
-    for _ in range(runs):
-        channel = f"bench-tune-{uuid.uuid4().hex}"
-        drive_bus = can.Bus(interface="virtual", channel=channel, receive_own_messages=False)
-        with tempfile.TemporaryDirectory() as scratch:
-            drive = DriveEmulator.from_plant_file(
-                ROOT / "plants" / "montech-belt.toml", 1, Path(scratch) / "p.json"
+    channel = f"bench-tune-{uuid.uuid4().hex}"
+    drive_bus = can.Bus(interface="virtual", channel=channel, receive_own_messages=False)
+    with tempfile.TemporaryDirectory() as scratch:
+        drive = DriveEmulator.from_plant_file(ROOT / "plants" / f"{stem}.toml", 1, Path(scratch) / "p.json")
+        network = canopen.Network()
+        start = time.monotonic()
+        try:
+            drive.start(drive_bus, pacing="free")
+            network.connect(interface="virtual", channel=channel, receive_own_messages=True)
+            client = DriveClient(network, 1)
+            session = TuningSession(
+                network, client, TuneOptions(strategy=strategy, **options), report_dir=Path(scratch) / "r"
             )
-            network = canopen.Network()
             try:
-                drive.start(drive_bus, pacing="free")
-                network.connect(interface="virtual", channel=channel, receive_own_messages=True)
-                client = DriveClient(network, 1)
-                report = TuningSession(network, client, TuneOptions()).run()
-                client.close()
+                report = session.run()
+            except TuningError as error:
+                report = json.loads((Path(scratch) / "r" / "report.json").read_text())
+                report["error"] = str(error)
             finally:
-                network.disconnect()
-                drive.stop()
-                drive_bus.shutdown()
-        rows.append(report)
-    wall = [r["timing"]["wall_s"] for r in rows]
-    drive_time = [r["timing"]["drive_time_s"] for r in rows]
-    last = rows[-1]
-    return {
-        "runs": runs,
-        "wall_s_median": statistics.median(wall),
-        "drive_time_s_median": statistics.median(drive_time),
-        "lost_samples": [r["measurement"]["lost_samples"] for r in rows],
-        "outcome": [r["outcome"] for r in rows],
-        "verified": last["verified"],
-        "predicted": last["predicted"],
-        "result": last["result"],
-    }
+                client.close()
+            report.setdefault("timing", {"wall_s": time.monotonic() - start, "drive_time_s": float("nan")})
+            report["drive_state_after"] = drive.firmware.status().state
+        finally:
+            network.disconnect()
+            drive.stop()
+            drive_bus.shutdown()
+    return report
+
+
+def _median(values: list) -> float:
+    values = [v for v in values if v is not None and math.isfinite(v)]
+    return statistics.median(values) if values else float("nan")
+
+
+def tuning_matrix(runs: int, strategies: tuple[str, ...], log=print) -> list[dict]:
+    """Every strategy on every plant of the suite, `runs` sessions each: one row per case (medians)."""
+    rows = []
+    cases = [(stem, strategy, options) for stem, options in SUITE for strategy in strategies]
+    cases.append((*STANDSTILL[:1], "paper", STANDSTILL[1]))
+    for i, (stem, strategy, options) in enumerate(cases, start=1):
+        reports = [tuning_run(stem, strategy, options) for _ in range(runs)]
+        verified = [r.get("verified") or {} for r in reports]
+        steps = [v.get("step") or {} for v in verified]
+        last = reports[-1]
+        result = last.get("result") or {}
+        robustness = (last.get("strategy") or {}).get("robustness") or {}
+        row = {
+            "plant": stem + (" (standstill)" if (stem, options) == STANDSTILL else ""),
+            "strategy": strategy,
+            "velocity_offset": options.get("velocity_offset", 0.0),
+            "runs": runs,
+            "filters": [f["type"] for f in result.get("filters", [])],
+            "Kp": result.get("Kp"),
+            "Tn": result.get("Tn"),
+            "predicted_bandwidth_hz": _median(
+                [(r.get("predicted") or {}).get("bandwidth_hz") for r in reports]
+            ),
+            "robust_worst_peaking_db": robustness.get("worst_peaking_db"),
+            "verified_bandwidth_hz": _median([v.get("bandwidth_hz") for v in verified]),
+            "verified_peaking_db": _median([v.get("peaking_db") for v in verified]),
+            "gain_margin_db": _median([v.get("gain_margin_db") for v in verified]),
+            "phase_margin_deg": _median([v.get("phase_margin_deg") for v in verified]),
+            "overshoot_pct": _median([s.get("overshoot_pct") for s in steps]),
+            "settling_time_s": _median([s.get("settling_time_s") for s in steps]),
+            "coherence_median": _median([(r.get("coherence") or {}).get("median") for r in reports]),
+            "drive_time_s": _median([r["timing"]["drive_time_s"] for r in reports]),
+            "wall_s": _median([r["timing"]["wall_s"] for r in reports]),
+            "outcomes": [r.get("outcome", "failed") for r in reports],
+            "errors": [r["error"] for r in reports if "error" in r],
+            "drive_states_after": [r["drive_state_after"] for r in reports],
+        }
+        rows.append(row)
+        log(
+            f"[{i}/{len(cases)}] {row['plant']} / {strategy}: {', '.join(row['outcomes'])}, "
+            f"verified {row['verified_bandwidth_hz']:.1f} Hz / {row['verified_peaking_db']:.2f} dB"
+        )
+    return rows
+
+
+def matrix_table(rows: list[dict]) -> list[str]:
+    """The suite as a plain-text table (also pasted into the README)."""
+    head = (
+        "plant",
+        "strategy",
+        "filters",
+        "pred Hz",
+        "robust dB",
+        "bw Hz",
+        "peak dB",
+        "GM dB",
+        "PM deg",
+        "overshoot %",
+        "settle ms",
+        "drive s",
+        "wall s",
+        "outcome",
+    )
+    lines = []
+    body = []
+    for r in rows:
+        outcomes = sorted(set(r["outcomes"]))
+        body.append(
+            (
+                r["plant"],
+                r["strategy"],
+                "+".join(r["filters"]) or "-",
+                f"{r['predicted_bandwidth_hz']:.1f}",
+                "-" if r["robust_worst_peaking_db"] is None else f"{r['robust_worst_peaking_db']:.2f}",
+                f"{r['verified_bandwidth_hz']:.1f}",
+                f"{r['verified_peaking_db']:.2f}",
+                f"{r['gain_margin_db']:.1f}",
+                f"{r['phase_margin_deg']:.0f}",
+                f"{r['overshoot_pct']:.1f}",
+                f"{r['settling_time_s'] * 1e3:.0f}",
+                f"{r['drive_time_s']:.1f}",
+                f"{r['wall_s']:.1f}",
+                "/".join(outcomes) + (f" ({len(r['outcomes'])} runs)" if len(r["outcomes"]) > 1 else ""),
+            )
+        )
+    widths = [max(len(str(x)) for x in col) for col in zip(head, *body, strict=True)]
+    fmt = lambda cells: "| " + " | ".join(f"{c:<{w}}" for c, w in zip(cells, widths, strict=True)) + " |"  # noqa: E731
+    lines.append(fmt(head))
+    lines.append("|" + "|".join("-" * (w + 2) for w in widths) + "|")
+    lines += [fmt(cells) for cells in body]
+    return lines
 
 
 def stream_decoding(frames_n: int = 1_000_000, cantools_n: int = 50_000, repeats: int = 5) -> dict:
@@ -231,16 +345,24 @@ def stream_decoding(frames_n: int = 1_000_000, cantools_n: int = 50_000, repeats
 
 
 def main() -> int:
+    from tuner_host.procedure import STRATEGIES
+
+    from .perf import frf_and_fit_time, long_realtime_run
+
     parser = argparse.ArgumentParser(description=__doc__.splitlines()[0])
     parser.add_argument("--runs", type=int, default=5, help="free-running runs per case")
     parser.add_argument("--drive-s", type=float, default=10.0, help="drive time per free-running run, s")
     parser.add_argument("--realtime-s", type=float, default=60.0, help="real-time pacing duration, s")
     parser.add_argument("--can-s", type=float, default=60.0, help="real-time run with the CAN stream, s")
-    parser.add_argument("--sessions", type=int, default=3, help="tuning sessions on the default plant")
+    parser.add_argument("--sessions", type=int, default=3, help="tuning sessions per plant and strategy")
+    parser.add_argument("--long-s", type=float, default=600.0, help="real-time run for the peak memory, s")
+    parser.add_argument("--strategies", default=",".join(STRATEGIES), help="comma-separated strategies")
     parser.add_argument("--out", default=str(ROOT / "bench" / "results.json"))
     args = parser.parse_args()
+    strategies = tuple(s for s in args.strategies.split(",") if s)
 
     loaded, bare = [], []
+    print(f"free-running real-time factor, {args.runs} x 2 runs of {args.drive_s:g} s ...", flush=True)
     for _ in range(args.runs):  # interleaved, so that clock changes of the machine hit both alike
         loaded += real_time_factor(True, args.drive_s, 1)
         bare += real_time_factor(False, args.drive_s, 1)
@@ -250,13 +372,30 @@ def main() -> int:
     stream = can_stream(args.can_s)
     print("stream decoding ...", flush=True)
     decoding = stream_decoding()
-    print(f"{args.sessions} tuning sessions on the default plant ...", flush=True)
-    session = tuning_session(args.sessions)
+    print("FRF and fit of a 60 s capture ...", flush=True)
+    analysis = frf_and_fit_time()
+    # The long real-time run (a subprocess, about 0.5 core) runs alongside the tuning sessions.
+    print(
+        f"real-time run of {args.long_s:g} s for the peak memory, in a subprocess alongside ...", flush=True
+    )
+    long_run: dict = {}
+    thread = threading.Thread(target=lambda: long_run.update(long_realtime_run(args.long_s)), daemon=True)
+    thread.start()
+    cases = len(SUITE) * len(strategies) + 1
+    print(f"tuning suite: {cases} cases x {args.sessions} sessions ...", flush=True)
+    matrix = tuning_matrix(args.sessions, strategies, log=lambda line: print(line, flush=True))
+    thread.join()
+    if not long_run:
+        raise RuntimeError("the long real-time run gave no result")
+
     results = {
         "machine": {
             "python": platform.python_version(),
             "processor": platform.processor() or platform.machine(),
+            "cpus": os.cpu_count(),
+            "date": time.strftime("%Y-%m-%d"),
         },
+        "tuning_suite": matrix,
         "free_running": {
             "plant": "montech-belt",
             "drive_s_per_run": args.drive_s,
@@ -268,88 +407,68 @@ def main() -> int:
         },
         "realtime": paced,
         "can_stream": stream,
-        "tuning_session": session,
         "stream_decoding": decoding,
+        "frf_and_fit_60s": analysis,
+        "long_realtime": long_run,
     }
+    print()
+    for line in matrix_table(matrix):
+        print(line)
     fr = results["free_running"]
     rows = [
         (
             "free-running RTF, 4 filters + PRBS (median)",
             f"{fr['rtf_4_filters_prbs_median']:.0f}x",
-            f"min {min(loaded):.0f}x, max {max(loaded):.0f}x over {args.runs} runs of {args.drive_s:g} s",
-        ),
-        (
-            "free-running RTF, bare loop (median)",
-            f"{fr['rtf_bare_median']:.0f}x",
-            f"loaded/bare = {fr['ratio_loaded_to_bare']:.2f}",
+            f"min {min(loaded):.0f}x, max {max(loaded):.0f}x over {args.runs} runs of {args.drive_s:g} s; "
+            f"bare loop {fr['rtf_bare_median']:.0f}x",
         ),
         (
             "real-time: chunk overruns",
             f"{paced['overruns']}",
-            f"of {paced['chunks']} chunks of {paced['chunk_ms']:g} ms",
+            f"of {paced['chunks']} chunks of {paced['chunk_ms']:g} ms; start lateness p50 "
+            f"{paced['lateness_p50_ms']:.3f} ms, p99 {paced['lateness_p99_ms']:.3f} ms",
         ),
         (
-            "real-time: start lateness p50 / p99",
-            f"{paced['lateness_p50_ms']:.3f} / {paced['lateness_p99_ms']:.3f} ms",
-            f"max {paced['lateness_max_ms']:.2f} ms over {paced['drive_s']:g} s",
-        ),
-    ]
-    rows += [
-        (
-            "CAN stream: frames received / expected",
+            "CAN stream 4 kHz: frames received / expected",
             f"{stream['stream_frames_received']} / {stream['stream_frames_expected']}",
-            f"lost by counter {stream['lost_by_counter']}, send buffer full {stream['send_buffer_full']}",
+            f"lost by counter {stream['lost_by_counter']}; {stream['bus_load_1mbit_worst_case'] * 100:.1f} % "
+            "of 1 Mbit/s (worst-case stuffing)",
         ),
         (
-            "CAN stream: overruns, emulator CPU share",
-            f"{stream['overruns']}, {stream['emulator_cpu_share'] * 100:.0f} %",
-            f"of {stream['chunks']} chunks; CPU = process minus the receiver thread",
+            "emulator CPU share in real time (stream on)",
+            f"{stream['emulator_cpu_share'] * 100:.0f} %",
+            f"{args.can_s:g} s run; {long_run['emulator_cpu_share'] * 100:.0f} % over the "
+            f"{long_run['duration_s']:.0f} s run",
         ),
-        (
-            "CAN stream: bus load at 1 Mbit/s",
-            f"{stream['bus_load_1mbit_worst_case'] * 100:.1f} %",
-            "worst-case bit stuffing, stream frames only",
-        ),
-    ]
-    verified = session["verified"]
-    rows += [
         (
             "stream decode: numpy / cantools (median)",
             "{:.1f} M / {:.0f} k frames/s".format(
                 decoding["numpy_frames_per_s_median"] / 1e6, decoding["cantools_frames_per_s_median"] / 1e3
             ),
-            f"ratio {decoding['ratio']:.0f}x; target >= 1 M/s and >= 10x",
+            f"ratio {decoding['ratio']:.0f}x",
         ),
         (
-            "tuning session (demo): wall / drive time (median)",
-            f"{session['wall_s_median']:.1f} / {session['drive_time_s_median']:.1f} s",
-            f"{session['runs']} runs, outcomes {', '.join(session['outcome'])}; target 20 s / 15 s",
+            "FRF / fit + PI design, 60 s capture (median)",
+            f"{analysis['frf_s_median'] * 1e3:.0f} / {analysis['fit_s_median'] * 1e3:.0f} ms",
+            f"{analysis['samples']} samples, {analysis['bins']} bins (paper strategy's analysis)",
         ),
         (
-            "tuning session: lost samples",
-            ", ".join(str(n) for n in session["lost_samples"]),
-            "in the open-loop measurement of each run",
-        ),
-        (
-            "tuning session: verified bandwidth / peaking",
-            f"{verified['bandwidth_hz']:.1f} Hz / {verified['peaking_db']:.2f} dB",
-            "predicted {bandwidth_hz:.1f} Hz / {peaking_db:.2f} dB".format(**session["predicted"]),
-        ),
-        (
-            "tuning session: verified margins",
-            f"GM {verified['gain_margin_db']:.1f} dB, PM {verified['phase_margin_deg']:.0f} deg",
-            f"Kp {session['result']['Kp']:.4f} A/(rad/s), Tn {session['result']['Tn'] * 1e3:.1f} ms, "
-            + ", ".join(f["type"] for f in session["result"]["filters"]),
+            f"peak memory, {long_run['duration_s'] / 60:.0f}-minute real-time run",
+            f"{long_run['peak_rss_mib']:.0f} MiB",
+            f"RSS {long_run['rss_start_mib']:.0f} -> {long_run['rss_end_mib']:.0f} MiB "
+            f"(growth {long_run['rss_growth_mib']:+.1f}); {long_run['stream_frames_received']} / "
+            f"{long_run['stream_frames_expected']} frames",
         ),
     ]
     width = max(len(r[0]) for r in rows)
-    print(f"\n{'figure':<{width}}  {'value':>16}  note")
+    print(f"\n{'figure':<{width}}  {'value':>20}  note")
     for name, value, note in rows:
-        print(f"{name:<{width}}  {value:>16}  {note}")
+        print(f"{name:<{width}}  {value:>20}  {note}")
     out = Path(args.out)
     out.parent.mkdir(parents=True, exist_ok=True)
     out.write_text(json.dumps(results, indent=2, default=float) + "\n")
-    print(f"\nwrote {out}")
+    (out.parent / "suite.md").write_text("\n".join(matrix_table(matrix)) + "\n")
+    print(f"\nwrote {out} and {out.parent / 'suite.md'}")
     return 0 if np.isfinite(fr["rtf_4_filters_prbs_median"]) else 1
 
 

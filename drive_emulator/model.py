@@ -142,6 +142,9 @@ def loop_metrics(f_hz: np.ndarray, open_loop: np.ndarray) -> LoopMetrics:
     t_db = 20 * np.log10(np.abs(closed_loop_response(open_loop)))
     l_db = 20 * np.log10(np.abs(open_loop))
     phase = np.degrees(np.unwrap(np.angle(open_loop)))
+    # A loop with integrators and lags starts between -360 and 0 deg; angle() may have put a lowest
+    # bin just past -180 deg at +179 deg, which would shift every reading by a turn.
+    phase -= 360.0 * np.ceil(phase[0] / 360.0)
     i = _crossing(f_hz, t_db, -3.0)
     bandwidth = _interpolate_log_f(f_hz, t_db, i, -3.0) if i is not None else float("nan")
     i = _crossing(f_hz, l_db, 0.0)

@@ -238,7 +238,9 @@ def test_new_plants_cover_the_suite() -> None:
         p = by_name[stem]
         return two_mass_parameters(p.motor.J, p.loads[0].J, p.loads[0].c, p.loads[0].d)
 
-    assert by_name["two-mass-1to1-stiff"].loads[0].J == pytest.approx(by_name["two-mass-1to1-stiff"].motor.J)
+    one_to_one = by_name["two-mass-1to1-stiff"]
+    j_load, j_motor = one_to_one.loads[0].J, one_to_one.motor.J
+    assert j_load == pytest.approx(j_motor)
     assert params("two-mass-1to48").ratio == pytest.approx(7.0, rel=1e-4)
     assert params("two-mass-1to48").f_AR_hz < 20.0
     nonlinear = by_name["two-mass-1to5-friction-backlash"]
@@ -450,7 +452,9 @@ def test_shipped_plants_load(stem: str) -> None:
     assert plant.name == stem
     assert plant.source == str(path)
     assert plant.is_linear == ("friction" not in stem)
-    assert dataclasses.replace(plant.motor, coulomb=0.0) == Motor(J=1.5e-4, kt=0.9, R=2.0, L=6.0e-3, i_max=15.0)
+    assert dataclasses.replace(plant.motor, coulomb=0.0) == Motor(
+        J=1.5e-4, kt=0.9, R=2.0, L=6.0e-3, i_max=15.0
+    )
     assert plant.drive == DriveHardware(current_loop_hz=1200.0, encoder_counts=1048576, dc_bus_v=560.0)
     assert isinstance(plant.drive.encoder_counts, int)
     assert plant.inertias().shape == (plant.n_masses,)

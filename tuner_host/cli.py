@@ -23,6 +23,7 @@ from rich.console import Console
 from rich.progress import BarColumn, Progress, TextColumn, TimeElapsedColumn
 
 from .client import HOST_NODE_ID, DriveClient, DriveError
+from .procedure import STRATEGIES
 from .session import TuneOptions, TuningError, TuningSession
 
 ROOT = Path(__file__).resolve().parent.parent
@@ -70,6 +71,7 @@ def _options(args: argparse.Namespace, plant_name: str | None = None) -> TuneOpt
         velocity_offset=args.velocity_offset,
         plant_name=plant_name,
         measure_only=getattr(args, "measure_only", False),
+        strategy=getattr(args, "strategy", "paper"),
     )
 
 
@@ -186,7 +188,9 @@ def cmd_demo(args: argparse.Namespace) -> int:
     return 0
 
 
-def analyse_frames(frames, node_id: int | None, peaking_db: float, extra: dict) -> list[dict]:
+def analyse_frames(
+    frames, node_id: int | None, peaking_db: float, extra: dict, strategy: str = "paper"
+) -> list[dict]:
     """Replay every session of `node_id` (or of every node) found in `frames`."""
     from .replay import ObjectNames, ReplayError, find_nodes, replay_session, split_sessions
 
@@ -212,7 +216,7 @@ def analyse_frames(frames, node_id: int | None, peaking_db: float, extra: dict) 
     for node in nodes:
         for session in split_sessions(frames, node, names):
             try:
-                report = replay_session(session, peaking_db)
+                report = replay_session(session, peaking_db, strategy=strategy)
             except ReplayError as error:
                 console.print(f"node {node}: {error}")
                 continue
@@ -263,7 +267,7 @@ def cmd_replay(args: argparse.Namespace) -> int:
         "broken_lines": len(log.problems),
         "dropcount": sum(d.count for d in log.dropcounts),
     }
-    reports = analyse_frames(Frames.from_log(log), args.node_id, args.peaking_db, extra)
+    reports = analyse_frames(Frames.from_log(log), args.node_id, args.peaking_db, extra, args.strategy)
     _show_reports(reports, Path(args.report) if args.report else None, args.json)
     return 0
 
@@ -338,7 +342,11 @@ def cmd_listen(args: argparse.Namespace) -> int:
         bus.shutdown()
     console.print(f"recorded {len(recorded)} frames")
     reports = analyse_frames(
-        Frames.from_messages(recorded), args.node_id, args.peaking_db, {"frames": len(recorded)}
+        Frames.from_messages(recorded),
+        args.node_id,
+        args.peaking_db,
+        {"frames": len(recorded)},
+        args.strategy,
     )
     _show_reports(reports, Path(args.report) if args.report else None, args.json)
     return 0
@@ -358,6 +366,17 @@ def _tune_arguments(parser: argparse.ArgumentParser) -> None:
         "--report", help="report folder (report.json, report.html, plots, samples, session.log)"
     )
     parser.add_argument("--json", action="store_true", help="print report.json to stdout")
+    _strategy_argument(parser, "the tuning strategy (default paper)")
+
+
+def _strategy_argument(parser: argparse.ArgumentParser, text: str) -> None:
+    parser.add_argument(
+        "--strategy",
+        choices=STRATEGIES,
+        default="paper",
+        help=f"{text}: paper = Krah 2004's procedure; optimal = filters and PI jointly, robust to "
+        "+-20 %% load inertia and stiffness; inertia = total inertia and a rigid-body rule, no filters",
+    )
 
 
 def build_parser() -> argparse.ArgumentParser:
@@ -390,6 +409,7 @@ def build_parser() -> argparse.ArgumentParser:
     replay.add_argument("--node-id", type=int, help="the drive's node id (default: every node in the log)")
     replay.add_argument("--peaking-db", type=float, default=1.0, help="the target of the recorded session")
     replay.add_argument("--report", help="report folder")
+    _strategy_argument(replay, "the strategy of the recorded session")
     replay.add_argument("--json", action="store_true", help="print report.json to stdout")
     replay.add_argument("--play", action="store_true", help="send the frames onto --interface/--channel")
     replay.add_argument("--interface", help="python-can interface (with --play)")
@@ -402,6 +422,7 @@ def build_parser() -> argparse.ArgumentParser:
     listen.add_argument("--channel", default="vcan0")
     listen.add_argument("--node-id", type=int, help="the drive's node id (default: every node seen)")
     listen.add_argument("--peaking-db", type=float, default=1.0)
+    _strategy_argument(listen, "the strategy of the sessions heard")
     listen.add_argument("--duration", type=float, help="stop after this many seconds (default: session end)")
     listen.add_argument("--report", help="report folder")
     listen.add_argument("--json", action="store_true")

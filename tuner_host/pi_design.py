@@ -90,11 +90,14 @@ def peak_db(L: np.ndarray, mask: np.ndarray | None = None) -> float:
     return float(20 * np.log10(np.max(np.abs(L / (1 + L)))))
 
 
-def _first_crossing(fn, lo: float, hi: float, ratio: float, limit: float) -> tuple[float, float] | None:
+def _first_crossing(
+    fn, lo: float, hi: float, ratio: float, limit: float, rel_tol: float = 1e-7
+) -> tuple[float, float] | None:
     """Scan x = lo, lo ratio, ... up to hi for the first x with fn(x) > limit; bisect (in log x) to it.
 
-    Returns (x_ok, x_bad) bracketing the crossing tightly, or None if fn stays <= limit up to hi.
-    A scan (not doubling) so that a narrow band of Kp where the loop first touches is not jumped over.
+    Returns (x_ok, x_bad) bracketing the crossing to `rel_tol`, or None if fn stays <= limit up to
+    hi. A scan (not doubling) so that a narrow band of Kp where the loop first touches is not jumped
+    over.
     """
     x_ok, x = lo, lo
     while True:
@@ -105,7 +108,7 @@ def _first_crossing(fn, lo: float, hi: float, ratio: float, limit: float) -> tup
         if x >= hi:
             return None
     x_bad = x
-    while x_bad / x_ok > 1 + 1e-7:
+    while x_bad / x_ok > 1 + rel_tol:
         mid = math.sqrt(x_ok * x_bad)
         if fn(mid) > limit:
             x_bad = mid
@@ -122,6 +125,7 @@ def design_pi(
     coherence: np.ndarray | None = None,
     min_coherence: float = 0.5,
     tn_min_s: float = 2.5e-4,
+    tn_max_s: float = 10.0,
 ) -> PIDesign:
     """Kp and Tn for the largest loop gain with max |T| <= `peaking_db`, on the measured G.
 
@@ -155,8 +159,9 @@ def design_pi(
         Per-bin coherence of the measurement, 0..1.
     min_coherence : float
         Reliability threshold for the constraint.
-    tn_min_s : float
-        Smallest Tn, s.
+    tn_min_s, tn_max_s : float
+        Range of Tn, s (the drive's). If even Tn = `tn_max_s` lifts the upper side above Mp, the
+        integral stays off (Tn = 0).
 
     Returns
     -------
@@ -195,7 +200,7 @@ def design_pi(
         raise ValueError("max |T| never reaches the peaking limit: the measured G looks unbounded")
     kp1 = bracket[0]
 
-    ki_max = TS_V / tn_min_s
+    ki_max, ki_min = TS_V / tn_min_s, TS_V / tn_max_s
 
     def upper_peak(kp: float, ki: float) -> float:
         L = loop(kp, ki)
@@ -205,7 +210,10 @@ def design_pi(
         """Largest ki (smallest Tn) with the upper-side peak <= Mp."""
         if upper_peak(kp, ki_max) <= mp - _TOL_DB:
             return ki_max
-        br = _first_crossing(lambda ki: upper_peak(kp, ki), ki_max * 1e-9, ki_max, 1.1, mp - _TOL_DB)
+        if upper_peak(kp, ki_min) > mp - _TOL_DB:
+            return 0.0
+        # ki to 1e-4: its lower end is kept, so the coarser bracket only errs on the safe side
+        br = _first_crossing(lambda ki: upper_peak(kp, ki), ki_min, ki_max, 1.1, mp - _TOL_DB, 1e-4)
         return ki_max if br is None else br[0]
 
     def overall(kp: float) -> tuple[float, float]:
@@ -230,7 +238,7 @@ def design_pi(
             if kp < kp1 * 1e-3:
                 raise ValueError("no Kp meets the peaking limit with the integral on")
         lo = kp
-        while kp_bad / lo > 1 + 1e-6:
+        while kp_bad / lo > 1 + 1e-5:
             mid = math.sqrt(lo * kp_bad)
             if acceptable(mid):
                 lo = mid

@@ -8,7 +8,7 @@ written to the drive -- so a replay computes bit for bit what the live session c
 from __future__ import annotations
 
 import math
-from dataclasses import dataclass
+from dataclasses import dataclass, field
 
 import numpy as np
 
@@ -30,9 +30,16 @@ from .fit import (
     propose_hf_filter,
 )
 from .frf import LoopMeasurement, estimate_loop, regenerate_excitation
+from .inertia import estimate_inertia, inertia_design, stiffness_step
+from .optimal import optimise
 from .pi_design import PIDesign, design_pi, predict
+from .robustness import PlantVariant, assess, plant_variants
+from .stability import nyquist
 
 N_FILTER_SLOTS = 4
+STRATEGIES = ("paper", "optimal", "inertia")
+"""``paper``: the paper's sequential procedure; ``optimal``: filters and PI jointly, robust to +-20 %
+load inertia and stiffness; ``inertia``: total inertia and a rigid-body rule, no filters."""
 MAX_PEAKING_EXCESS_DB = 0.5  # verified peaking above the target by more than this: back off
 BACK_OFF_DB = 1.0  # Kp step of a back-off
 
@@ -129,7 +136,12 @@ def filters_from_params(params: dict) -> tuple[FilterSpec, ...]:
 
 @dataclass(frozen=True)
 class TuningPlan:
-    """What the measured open loop leads to (steps 3 and 4 of the paper's procedure)."""
+    """What the measured open loop leads to (steps 3 and 4 of the paper's procedure, or another
+    strategy's design on the same data).
+
+    ``lead``, ``choice`` and ``hf_filter`` are the paper's analysis (computed for every strategy, so
+    the report can compare); ``result`` is the chosen strategy's design, ``paper`` the paper's.
+    """
 
     freq_hz: np.ndarray
     G: np.ndarray
@@ -141,14 +153,27 @@ class TuningPlan:
     result: PIDesign
     before_L: np.ndarray
     before: LoopMetrics
+    strategy: str = "paper"
+    paper: PIDesign | None = None
+    variants: tuple[PlantVariant, ...] = ()
+    notes: tuple[str, ...] = ()
+    details: dict = field(default_factory=dict)
 
 
 def plan_tuning(
-    measurement: LoopMeasurement, kp_measure: float, motor: MotorData, peaking_db: float, backup: dict
+    measurement: LoopMeasurement,
+    kp_measure: float,
+    motor: MotorData,
+    peaking_db: float,
+    backup: dict,
+    strategy: str = "paper",
 ) -> TuningPlan:
     """G = L / Kp (integral and filters off while measuring); the gain-increase effect and its lead
     fit; the lag filter by the paper's rule; a notch / low pass where a high-frequency resonance
-    still limits; the PI by the peaking oval; the original tuning's prediction on the same G."""
+    still limits; the PI by the peaking oval; the original tuning's prediction on the same G. Then
+    the `strategy`'s design (``STRATEGIES``) and its robustness on the varied plants."""
+    if strategy not in STRATEGIES:
+        raise ValueError(f"strategy must be one of {', '.join(STRATEGIES)} (got {strategy!r})")
     f = measurement.freq_hz
     G = measurement.L / kp_measure
     coherence = measurement.coherence
@@ -159,7 +184,7 @@ def plan_tuning(
     hf = propose_hf_filter(f, G, coherence, tuple(filters), design_pi, peaking_db)
     if hf is not None:
         filters.append(hf)
-    result = design_pi(f, G, tuple(filters), peaking_db, coherence)
+    paper = design_pi(f, G, tuple(filters), peaking_db, coherence)
     before_L, before = predict(
         f,
         G,
@@ -167,7 +192,71 @@ def plan_tuning(
         float(backup["velocity_loop.Tn"]),
         filters_from_params(backup),
     )
-    return TuningPlan(f, G, coherence, H, lead, choice, hf, result, before_L, before)
+    variants = plant_variants(f, G, motor, lead, coherence)
+    notes: list[str] = []
+    details: dict = {"strategy": strategy}
+    if strategy == "paper":
+        result = paper
+    elif strategy == "inertia":
+        estimate = estimate_inertia(f, G, coherence, motor)
+        result, rigid, steps = inertia_design(f, G, motor, estimate, peaking_db)
+        notes.append(
+            f"inertia: J_total {estimate.J_total:.3g} kg m^2 ({estimate.ratio:.2f} x the motor's) from "
+            f"{estimate.bins} bins {estimate.band_hz[0]:.1f}-{estimate.band_hz[1]:.1f} Hz; rigid-body rule "
+            f"Kp {rigid.Kp:.4g}, Tn {rigid.Tn * 1e3:.2f} ms"
+            + (f"; stability guard lowered the stiffness by {steps} dB" if steps else "")
+        )
+        details["inertia"] = {
+            **estimate.as_dict(),
+            "rule": {"Kp": rigid.Kp, "Tn": rigid.Tn, "rigid_model": rigid.predicted.as_dict()},
+            "guard_steps_db": steps,
+        }
+    else:
+        optimal = optimise(f, G, coherence, lead, peaking_db, paper, variants)
+        best = optimal.best
+        paper_robust = optimal.paper is not None and not optimal.paper.kp_reduced
+        if paper_robust and best.design.predicted.bandwidth_hz < paper.predicted.bandwidth_hz:
+            result = paper  # the -3 dB bandwidth is the figure compared: never below the paper's
+            notes.append("optimal: no robust chain wider than the paper's; the paper's design is kept")
+        else:
+            result = best.design
+            notes.append(
+                f"optimal: chain {best.chain} ({', '.join(s.type for s in result.filters) or 'no filters'}), "
+                f"predicted {result.predicted.bandwidth_hz:.1f} Hz against the paper's "
+                f"{paper.predicted.bandwidth_hz:.1f} Hz"
+                + ("; Kp lowered to stay robust" if best.kp_reduced else "")
+            )
+        details["optimal"] = {"tried": optimal.tried, "paper_robust": paper_robust}
+    robustness = assess(f, variants, result, coherence)
+    details["robustness"] = {**robustness.as_dict(), "holds": robustness.holds(peaking_db)}
+    details["paper"] = {
+        "filters": [filter_json(s) for s in paper.filters],
+        "Kp": paper.Kp,
+        "Tn": paper.Tn,
+        "predicted": paper.predicted.as_dict(),
+        "robustness": assess(f, variants, paper, coherence).as_dict(),
+    }
+    notes.append(
+        f"robustness (J_L and c +-20 %): worst peaking {robustness.worst_peaking_db:.2f} dB "
+        f"({robustness.worst_variant or '-'})" + ("" if robustness.all_stable else ", a variant is unstable")
+    )
+    return TuningPlan(
+        f,
+        G,
+        coherence,
+        H,
+        lead,
+        choice,
+        hf,
+        result,
+        before_L,
+        before,
+        strategy,
+        paper,
+        variants,
+        tuple(notes),
+        details,
+    )
 
 
 MAX_PRBS_BITS = 14  # 0.24 Hz resolution, 4 s periods
@@ -184,15 +273,55 @@ def resolution_bits(plan: TuningPlan, bits: int) -> int:
     return needed
 
 
-def looks_stable(L: np.ndarray, metrics: LoopMetrics) -> bool:
-    """Positive gain and phase margins; a loop that never reaches 0 dB on the grid (a low measuring
-    gain: its crossover lies below the lowest bin, where an integrating plant has -90 deg) has no phase
-    margin to read and is stable if its gain margin is positive."""
-    if not metrics.gain_margin_db > 0:
+def looks_stable(f_hz: np.ndarray, L: np.ndarray, metrics: LoopMetrics, integrators: int) -> bool:
+    """Stable by the Nyquist count on the discrete L (``stability.nyquist``), and with positive gain
+    and phase margins (a conditionally stable loop is not accepted either). A loop that never reaches
+    0 dB on the grid (a low measuring gain) has no phase margin to read and needs only the count."""
+    if not nyquist(f_hz, L, integrators).stable or not metrics.gain_margin_db > 0:
         return False
-    if math.isnan(metrics.phase_margin_deg):
-        return bool(np.all(np.abs(L) < 1.0))
-    return metrics.phase_margin_deg > 0
+    return math.isnan(metrics.phase_margin_deg) or metrics.phase_margin_deg > 0
+
+
+COHERENCE_BAND_HZ = (10.0, 1000.0)
+LOW_COHERENCE = 0.9
+
+
+def coherence_summary(measurement: LoopMeasurement, velocity_offset: float = 0.0) -> dict:
+    """How linear the measured response was: the coherence over 10..1000 Hz, and what it says.
+
+    A plant with friction or backlash excited around standstill (or a noisy one) gives a response
+    that is not a linear function of the excitation, and the coherence falls; measured at a velocity
+    offset, friction keeps its sign and the gear flanks stay in contact, and it recovers.
+    """
+    f, coherence = measurement.freq_hz, measurement.coherence
+    band = (f >= COHERENCE_BAND_HZ[0]) & (f <= COHERENCE_BAND_HZ[1])
+    values = coherence[band] if np.any(band) else coherence
+    freqs = f[band] if np.any(band) else f
+    low = float(np.mean(values < LOW_COHERENCE))
+    lowest = int(np.argmin(values))
+    summary = {
+        "band_hz": list(COHERENCE_BAND_HZ),
+        "median": float(np.median(values)),
+        "share_below_0_9": low,
+        "lowest": float(values[lowest]),
+        "lowest_hz": float(freqs[lowest]),
+        "velocity_offset": velocity_offset,
+    }
+    text = (
+        f"coherence over {COHERENCE_BAND_HZ[0]:g}-{COHERENCE_BAND_HZ[1]:g} Hz: "
+        f"median {summary['median']:.3f}, "
+        f"{100 * low:.0f} % of bins below {LOW_COHERENCE}, lowest {summary['lowest']:.2f} at "
+        f"{summary['lowest_hz']:.0f} Hz"
+    )
+    if low > 0.1:
+        text += (
+            "; the response is not linear in the excitation here (friction or backlash around "
+            "standstill, or noise)" + ("" if velocity_offset else ": measure with a velocity offset")
+        )
+    elif velocity_offset:
+        text += f"; at a velocity offset of {velocity_offset:g} rad/s the response is linear"
+    summary["text"] = text
+    return summary
 
 
 @dataclass(frozen=True)
@@ -202,17 +331,21 @@ class Verdict:
     message: str
 
 
-def judge_verification(measurement: LoopMeasurement, peaking_db: float) -> Verdict:
-    """The measured loop keeps the target (within 0.5 dB) and looks stable?"""
+def judge_verification(measurement: LoopMeasurement, peaking_db: float, integrators: int) -> Verdict:
+    """The measured loop keeps the target (within 0.5 dB) and is stable (`integrators`: 2 with the
+    PI's integral on, else 1)?"""
     metrics = loop_metrics(measurement.freq_hz, measurement.L)
-    stable = looks_stable(measurement.L, metrics)
+    stable = looks_stable(measurement.freq_hz, measurement.L, metrics, integrators)
     accepted = stable and metrics.peaking_db - peaking_db <= MAX_PEAKING_EXCESS_DB
     message = f"peaking {metrics.peaking_db:.2f} dB" + ("" if stable else " and the loop looks unstable")
     return Verdict(accepted, metrics, message)
 
 
 def back_off(plan: TuningPlan, result: PIDesign) -> PIDesign:
-    """Kp lower by 1 dB, the rest kept, predicted again on the measured G."""
+    """Kp lower by 1 dB, the rest kept, predicted again on the measured G (the ``inertia`` strategy
+    lowers its stiffness: Kp down and Tn up by 1 dB)."""
+    if plan.strategy == "inertia":
+        return stiffness_step(result, plan.freq_hz, plan.G)
     kp = result.Kp * 10 ** (-BACK_OFF_DB / 20)
     L, metrics = predict(plan.freq_hz, plan.G, kp, result.Tn, result.filters)
     return PIDesign(kp, result.Tn, result.filters, L, metrics, result.kp_only)
@@ -313,6 +446,8 @@ def build_report_skeleton(
             },
         },
         "motor": motor.__dict__,
+        "strategy": plan.details,
+        "coherence": coherence_summary(measurement, velocity_offset),
     }
 
 

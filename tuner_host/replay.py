@@ -365,8 +365,11 @@ def _filters_off(settings: dict) -> bool:
     return all(settings.get(f"filter{slot}.type", "off") == "off" for slot in range(1, 5))
 
 
-def replay_session(session: SessionLog, peaking_db: float = 1.0, max_lost_share: float = 0.05) -> dict:
-    """Re-run a session's analysis from its log; returns a report like the live one."""
+def replay_session(
+    session: SessionLog, peaking_db: float = 1.0, max_lost_share: float = 0.05, strategy: str = "paper"
+) -> dict:
+    """Re-run a session's analysis from its log with the session's `strategy` and target (they do not
+    travel over the bus); returns a report like the live one."""
     if session.kp_measure is None:
         raise ReplayError(f"node {session.node_id}: the session never set a measuring gain")
     prbs = [m for m in session.measurements if m.start_tick is not None]
@@ -396,7 +399,7 @@ def replay_session(session: SessionLog, peaking_db: float = 1.0, max_lost_share:
             messages.append(f"measurement at tick {m.start_tick}: {c.lost} of {c.expected} samples lost")
     motor = MotorData.from_parameters(session.reads)
     measurement = estimate(c_open)
-    plan = plan_tuning(measurement, session.kp_measure, motor, peaking_db, session.backup)
+    plan = plan_tuning(measurement, session.kp_measure, motor, peaking_db, session.backup, strategy)
     report = build_report_skeleton(
         node_id=session.node_id,
         plant=None,
@@ -416,7 +419,8 @@ def replay_session(session: SessionLog, peaking_db: float = 1.0, max_lost_share:
     verdict = None
     for i, (m, c) in enumerate(verifications):
         verified = estimate(c)
-        verdict = judge_verification(verified, peaking_db)
+        integrators = 2 if float(m.settings.get("velocity_loop.Tn", 0.0)) > 0 else 1
+        verdict = judge_verification(verified, peaking_db, integrators)
         later_steps = [s for s in steps if s.position > m.position]
         step = None
         if later_steps:
@@ -434,7 +438,7 @@ def replay_session(session: SessionLog, peaking_db: float = 1.0, max_lost_share:
     else:
         outcome = "dry_run"
     report["outcome"] = outcome
-    report["messages"] = messages
+    report["messages"] = [*plan.notes, *messages]
     report["replay"] = {
         "measurements": [
             {

@@ -48,6 +48,7 @@ from .procedure import (
     back_off,
     build_report_skeleton,
     capture_from_frames,
+    coherence_summary,
     complex_json,
     estimate,
     judge_verification,
@@ -63,6 +64,8 @@ AMPLITUDE_QUANTUM = 1.0 / 64.0
 START_AMPLITUDE_QUANTA = 20  # first ranging amplitude, in quanta of the velocity estimate
 STREAM_STALL_S = 10.0  # no stream frame for this long during a measurement: the link is dead
 MIN_AMPLITUDE_QUANTA = 400  # the measurement amplitude floor, in quanta of the velocity estimate
+VERIFY_ATTEMPTS = 3  # verifications (each after a 1 dB back-off) before the session rolls back
+INERTIA_ATTEMPTS = 6  # the inertia baseline steps its stiffness down like a vendor's tuner
 
 
 class TuningError(RuntimeError):
@@ -95,6 +98,8 @@ class TuneOptions:
         The drive disables when the host's heartbeat is silent this long.
     measure_crossover_hz : float
         The measuring Kp makes the motor-only loop cross 0 dB here (low: stable with margin).
+    strategy : str
+        ``paper`` (default), ``optimal`` or ``inertia`` (``procedure.STRATEGIES``).
     """
 
     peaking_db: float = 1.0
@@ -110,6 +115,7 @@ class TuneOptions:
     step_size_rad_s: float = 5.0
     plant_name: str | None = None
     measure_only: bool = False
+    strategy: str = "paper"
 
 
 Progress = Callable[[str, float], None]
@@ -239,7 +245,7 @@ class TuningSession:
 
         # 3. filter, 4. PI
         self.progress("fit", 0.0)
-        plan = plan_tuning(measurement, kp_meas, motor, o.peaking_db, self.state.backup)
+        plan = plan_tuning(measurement, kp_meas, motor, o.peaking_db, self.state.backup, o.strategy)
         needed = resolution_bits(plan, bits)
         if needed > bits:
             # the lowest resonance needs a finer frequency grid (about a tenth of its frequency)
@@ -250,10 +256,15 @@ class TuningSession:
             bits = needed
             capture = self._capture("open_loop", amplitude, bits, periods=o.periods)
             measurement = estimate(capture)
-            plan = plan_tuning(measurement, kp_meas, motor, o.peaking_db, self.state.backup)
-        self.state.messages.append(f"filter choice: {plan.choice.order} ({plan.choice.reason})")
+            plan = plan_tuning(measurement, kp_meas, motor, o.peaking_db, self.state.backup, o.strategy)
+        self.state.messages.append(coherence_summary(measurement, o.velocity_offset)["text"])
+        paper_says = "filter choice" if o.strategy == "paper" else "the paper's filter choice"
+        self.state.messages.append(f"{paper_says}: {plan.choice.order} ({plan.choice.reason})")
         if plan.hf_filter is not None:
-            self.state.messages.append(f"added a {plan.hf_filter.type} for a high-frequency resonance")
+            self.state.messages.append(
+                f"the paper's procedure adds a {plan.hf_filter.type} for a high-frequency resonance"
+            )
+        self.state.messages.extend(plan.notes)
         self.progress("fit", 1.0)
         self.progress("PI design", 1.0)
         result = plan.result
@@ -266,21 +277,26 @@ class TuningSession:
             self._finish(commit=False)
             return self._complete(report)
 
-        # 5. write, 6. verify (with back-off)
-        for attempt in range(3):
+        # 5. write, 6. verify (with back-off). A verification whose excitation hits the current or
+        # velocity limit is a loop far off its prediction (an oscillation): it backs off as well.
+        attempts = INERTIA_ATTEMPTS if o.strategy == "inertia" else VERIFY_ATTEMPTS
+        for attempt in range(attempts):
             self._write_result(plan, result)
-            verdict, verified_measurement, step = self._verify(result, amplitude, bits)
-            self._set_result(report, result, verdict, verified_measurement, step)
-            if verdict.accepted:
-                break
-            self.state.messages.append(
-                f"verification {attempt + 1}: {verdict.message}; backing off Kp by 1 dB"
-            )
+            try:
+                verdict, verified_measurement, step = self._verify(result, amplitude, bits)
+            except _ExcitationEnded as ended:
+                problem = f"the excitation hit the {ended.reason} limit"
+            else:
+                self._set_result(report, result, verdict, verified_measurement, step)
+                if verdict.accepted:
+                    break
+                problem = verdict.message
+            self.state.messages.append(f"verification {attempt + 1}: {problem}; backing off by 1 dB")
             result = back_off(plan, result)
         else:
             raise TuningError(
-                "the verified loop keeps exceeding the peaking target "
-                f"({verdict.metrics.peaking_db:.2f} dB > {o.peaking_db + 0.5:.2f} dB) after backing off"
+                f"the verified loop keeps failing ({problem}; target {o.peaking_db + 0.5:.2f} dB) "
+                f"after {attempts} attempts"
             )
         report["outcome"] = "tuned"
         self._finish(commit=True)
@@ -306,7 +322,9 @@ class TuningSession:
         self.progress("measure", 0.0)
         capture = self._capture("present", amplitude, o.prbs_bits, periods=o.periods)
         measurement = estimate(capture)
-        verdict = judge_verification(measurement, o.peaking_db)
+        verdict = judge_verification(
+            measurement, o.peaking_db, 2 if float(backup["velocity_loop.Tn"]) > 0 else 1
+        )
         self.progress("measure", 0.7)
         step = self._step()
         self.progress("measure", 1.0)
@@ -460,7 +478,7 @@ class TuningSession:
         steps.append(("Tn", {"velocity_loop.Tn": result.Tn}, result.Kp, result.Tn, result.filters))
         for name, _, kp, tn, filters in steps:
             L, metrics = predict(plan.freq_hz, plan.G, kp, tn, filters)
-            if not looks_stable(L, metrics):
+            if not looks_stable(plan.freq_hz, L, metrics, 2 if tn > 0 else 1):
                 raise TuningError(f"writing {name} would pass through a loop predicted unstable: {metrics}")
         for i, (_, values, *_) in enumerate(steps):
             self.progress("write", i / len(steps))
@@ -477,7 +495,7 @@ class TuningSession:
         )
         capture = self._capture("verify", amplitude_v, bits, periods=self.options.periods)
         measurement = estimate(capture)
-        verdict = judge_verification(measurement, self.options.peaking_db)
+        verdict = judge_verification(measurement, self.options.peaking_db, 2 if result.Tn > 0 else 1)
         self.progress("verify", 0.7)
         step = self._step()
         self.progress("verify", 1.0)

@@ -1,0 +1,213 @@
+"""The tuning strategies on the analytic plant responses: inertia estimate and rigid-body rule, the
+plant variants against the truly varied plants, the joint optimiser against the paper's procedure.
+
+The analytic G (``drive_emulator.model.plant_response``) at the PRBS bins stands in for a perfect
+measurement; the sessions over CAN are in test_strategy_sessions.py.
+"""
+
+from __future__ import annotations
+
+import dataclasses
+import math
+from pathlib import Path
+
+import numpy as np
+import pytest
+
+from drive_emulator.excitation import ExcitationSpec, excited_bins
+from drive_emulator.model import filter_chain_response, pi_response, plant_response
+from drive_emulator.plant import Plant, load_plant
+from tuner_host.fit import MotorData
+from tuner_host.frf import LoopMeasurement
+from tuner_host.inertia import estimate_inertia, inertia_design
+from tuner_host.pi_design import peak_db
+from tuner_host.procedure import STRATEGIES, plan_tuning
+from tuner_host.robustness import plant_variants
+from tuner_host.stability import nyquist
+
+PLANTS = Path(__file__).resolve().parent.parent / "plants"
+MP_DB = 1.0
+COMPLIANT = ("two-mass-1to1-stiff", "two-mass-1to9", "two-mass-1to48", "montech-belt", "three-mass-chain")
+BACKUP = {"velocity_loop.Kp": 0.05, "velocity_loop.Tn": 0.01}
+KP_MEAS = 0.05
+
+
+def _bins(bits: int = 11) -> np.ndarray:
+    spec = ExcitationSpec(kind="prbs", amplitude=1.0, prbs_bits=bits, prbs_divider=1)
+    return excited_bins(spec) * 4000.0 / ((1 << bits) - 1)
+
+
+def _measurement(plant: Plant, bits: int = 11) -> LoopMeasurement:
+    """A perfect P-only open-loop measurement of `plant` (L = Kp G at the excited bins)."""
+    f = _bins(bits)
+    L = KP_MEAS * plant_response(plant, f)
+    return LoopMeasurement(
+        freq_hz=f, L=L, T=L / (1 + L), coherence=np.ones(f.size), periods_used=4, samples_filled=0
+    )
+
+
+def _plant(stem: str) -> Plant:
+    return load_plant(PLANTS / f"{stem}.toml")
+
+
+def _bits(stem: str) -> int:
+    return 12 if stem == "two-mass-1to48" else 11  # the session's finer grid for the 12 Hz mode
+
+
+@pytest.fixture(scope="module")
+def plans() -> dict:
+    """plan_tuning of every strategy on every linear plant of the suite."""
+    out = {}
+    for stem in ("rigid-motor", *COMPLIANT, "stiff-1khz-resonance"):
+        plant = _plant(stem)
+        m = _measurement(plant, _bits(stem))
+        for strategy in STRATEGIES:
+            out[stem, strategy] = plan_tuning(
+                m, KP_MEAS, MotorData.from_plant(plant), MP_DB, BACKUP, strategy
+            )
+    return out
+
+
+# ------------------------------------------------------------------------------------------ inertia
+@pytest.mark.parametrize("stem", ["rigid-motor", "two-mass-1to9", "two-mass-1to48", "montech-belt"])
+def test_inertia_estimate_is_the_total_inertia(stem: str) -> None:
+    plant = _plant(stem)
+    m = _measurement(plant, _bits(stem))
+    estimate = estimate_inertia(m.freq_hz, m.L / KP_MEAS, m.coherence, MotorData.from_plant(plant))
+    total = float(np.sum(plant.inertias()))
+    # below the anti-resonance the load moves with the motor; the lowest bins lie at f_AR / 6 or lower
+    assert estimate.J_total == pytest.approx(total, rel=0.06)
+    assert estimate.bins >= 2
+
+
+def test_inertia_rule_on_a_rigid_motor_is_the_peaking_design(plans) -> None:
+    # On a rigid body the rigid-body rule is exact: the same design as the paper's (no filter).
+    inertia, paper = plans["rigid-motor", "inertia"].result, plans["rigid-motor", "paper"].result
+    assert inertia.filters == () and paper.filters == ()
+    assert inertia.Kp == pytest.approx(paper.Kp, rel=0.03)
+    assert inertia.predicted.peaking_db == pytest.approx(MP_DB, abs=0.05)
+
+
+@pytest.mark.parametrize("stem", COMPLIANT)
+def test_paper_beats_inertia_on_compliant_plants(plans, stem: str) -> None:
+    # On the true plant: the paper's design is wider at the target, or the rule breaks the target.
+    paper, inertia = plans[stem, "paper"].result, plans[stem, "inertia"].result
+    assert paper.predicted.peaking_db <= MP_DB + 1e-3
+    wider = paper.predicted.bandwidth_hz > inertia.predicted.bandwidth_hz
+    violates = inertia.predicted.peaking_db > MP_DB + 0.5
+    assert wider or violates, (paper.predicted, inertia.predicted)
+
+
+def test_inertia_guard_makes_the_rule_stable() -> None:
+    # The rule's gain on the 1:9 plant (its rigid model believes 10 x the motor's inertia and the
+    # load decouples above f_R) is unstable; the guard steps it down until the Nyquist count is 0.
+    plant = _plant("two-mass-1to9")
+    m = _measurement(plant)
+    G = m.L / KP_MEAS
+    motor = MotorData.from_plant(plant)
+    estimate = estimate_inertia(m.freq_hz, G, m.coherence, motor)
+    design, rigid, steps = inertia_design(m.freq_hz, G, motor, estimate, MP_DB)
+    rule_L = pi_response(rigid.Kp, rigid.Tn, m.freq_hz) * G
+    assert not nyquist(m.freq_hz, rule_L, 2).stable
+    assert steps > 0 and nyquist(m.freq_hz, design.L, 2).stable
+    assert design.Kp == pytest.approx(rigid.Kp * 10 ** (-steps / 20), rel=1e-9)
+    assert design.Tn == pytest.approx(rigid.Tn * 10 ** (steps / 20), rel=1e-9)
+
+
+# -------------------------------------------------------------------------------------- robustness
+def _varied(plant: Plant, inertia: float, stiffness: float) -> Plant:
+    """The plant with its (last) load's inertia and every coupling's stiffness scaled."""
+    loads = list(plant.loads)
+    loads[-1] = dataclasses.replace(loads[-1], J=loads[-1].J * inertia)
+    loads = [dataclasses.replace(ld, c=ld.c * stiffness) for ld in loads]
+    return dataclasses.replace(plant, loads=tuple(loads))
+
+
+@pytest.mark.parametrize("stem", ["montech-belt", "two-mass-1to9", "stiff-1khz-resonance"])
+def test_variants_follow_the_truly_varied_plant(stem: str) -> None:
+    # The measured G reshaped for +-20 % must look like the plant that really changed: its
+    # resonance peak at the same bin (within 2 %) and the response within 2 dB away from the peak.
+    plant = _plant(stem)
+    m = _measurement(plant)
+    G = m.L / KP_MEAS
+    plan = plan_tuning(m, KP_MEAS, MotorData.from_plant(plant), MP_DB, BACKUP)
+    variants = {v.name: v.G for v in plant_variants(m.freq_hz, G, MotorData.from_plant(plant), plan.lead)}
+    f = m.freq_hz
+    for name, (inertia, stiffness) in {"c -20 %": (1.0, 0.8), "c +20 %": (1.0, 1.2)}.items():
+        truth = plant_response(_varied(plant, inertia, stiffness), f)
+        peak = np.argmax(np.abs(truth) * f)
+        assert f[np.argmax(np.abs(variants[name]) * f)] == pytest.approx(f[peak], rel=0.02), name
+        away = np.abs(f - f[peak]) > 0.15 * f[peak]
+        error_db = np.abs(20 * np.log10(np.abs(variants[name][away] / truth[away])))
+        assert np.quantile(error_db, 0.95) < 2.0, (name, np.quantile(error_db, 0.95))
+
+
+def test_variant_count_and_names() -> None:
+    plant = _plant("montech-belt")
+    m = _measurement(plant)
+    plan = plan_tuning(m, KP_MEAS, MotorData.from_plant(plant), MP_DB, BACKUP)
+    names = [v.name for v in plant_variants(m.freq_hz, m.L / KP_MEAS, MotorData.from_plant(plant), plan.lead)]
+    assert len(names) == 8 and len(set(names)) == 8
+    assert "J_L +20 %, c -20 %" in names
+    with pytest.raises(ValueError, match="spread"):
+        plant_variants(m.freq_hz, m.L, MotorData.from_plant(plant), plan.lead, spread=1.5)
+
+
+# ------------------------------------------------------------------------------------------ optimal
+@pytest.mark.parametrize("stem", ["rigid-motor", *COMPLIANT, "stiff-1khz-resonance"])
+def test_optimal_is_never_narrower_than_the_paper_when_that_is_robust(plans, stem: str) -> None:
+    paper_plan, optimal = plans[stem, "paper"], plans[stem, "optimal"]
+    paper_robust = optimal.details["optimal"]["paper_robust"]
+    ours, theirs = optimal.result.predicted, paper_plan.result.predicted
+    assert ours.peaking_db <= MP_DB + 1e-3
+    assert optimal.details["robustness"]["holds"]
+    if paper_robust:
+        assert ours.bandwidth_hz >= theirs.bandwidth_hz - 1e-9
+    print(
+        f"{stem}: optimal {ours.bandwidth_hz:.1f} Hz, paper {theirs.bandwidth_hz:.1f} Hz, "
+        f"paper robust {paper_robust}"
+    )
+
+
+@pytest.mark.parametrize(
+    "stem", ["montech-belt", "two-mass-1to9", "stiff-1khz-resonance", "two-mass-1to1-stiff"]
+)
+def test_optimal_keeps_the_peaking_on_the_truly_varied_plants(plans, stem: str) -> None:
+    # The independent check of the robustness claim: the optimal tuning on the real plants with
+    # J_L and c at +-20 % (not the reshaped data the optimiser saw) stays stable and within 1 dB
+    # (plus 0.3 dB for what the reshaping cannot know).
+    plant = _plant(stem)
+    design = plans[stem, "optimal"].result
+    f = _bins()
+    controller = pi_response(design.Kp, design.Tn, f) * filter_chain_response(design.filters, f)
+    for inertia in (0.8, 1.0, 1.2):
+        for stiffness in (0.8, 1.0, 1.2):
+            L = controller * plant_response(_varied(plant, inertia, stiffness), f)
+            assert nyquist(f, L, 2).stable, (inertia, stiffness)
+            assert peak_db(L) <= MP_DB + 1.0 + 0.3, (inertia, stiffness, peak_db(L))
+
+
+def test_optimal_widens_the_1khz_resonance_plant(plans) -> None:
+    # The paper's lag filter cannot treat a mode above its fit band; a low pass or notch can.
+    optimal, paper = (
+        plans["stiff-1khz-resonance", "optimal"].result,
+        plans["stiff-1khz-resonance", "paper"].result,
+    )
+    assert optimal.predicted.bandwidth_hz > 2 * paper.predicted.bandwidth_hz
+    assert any(s.type in ("notch", "lowpass2") for s in optimal.filters)
+
+
+def test_unknown_strategy_is_refused() -> None:
+    plant = _plant("rigid-motor")
+    with pytest.raises(ValueError, match="strategy must be one of paper, optimal, inertia"):
+        plan_tuning(_measurement(plant), KP_MEAS, MotorData.from_plant(plant), MP_DB, BACKUP, "magic")
+
+
+def test_nyquist_rejects_what_margins_alone_would_pass() -> None:
+    # A loop unstable by the roots yet with a "positive" reading at its first crossings: a P-only
+    # loop on the 1:9 plant with a high gain (it crosses 0 dB several times round the resonance).
+    plant = _plant("two-mass-1to9")
+    f = _bins()
+    L = 1.5 * plant_response(plant, f)
+    assert not nyquist(f, L, 1).stable
+    assert math.isfinite(float(np.max(np.abs(L))))

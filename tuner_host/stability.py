@@ -1,0 +1,115 @@
+"""Closed-loop stability of a sampled velocity loop by the Nyquist criterion on its frequency response.
+
+Margins alone can be fooled: a loop whose phase crosses -180 deg several times, or that never reaches
+0 dB on the grid, has margins that say little. The Nyquist criterion counts the closed-loop poles
+outside the unit circle from the open loop L(e^{j w Ts}) alone, so it holds for measured data too.
+
+The discrete loop L(z) = C(z) F(z) G(z) has `integrators` poles at z = 1 (the rigid body's, and the
+PI's when the integral is on) and none outside the unit circle (a passive mechanism). Going round the
+unit circle counter-clockwise, with a small detour outside it around z = 1, the exterior of the circle
+holds Z closed-loop poles with
+
+    Z = -(2 D - k pi) / (2 pi)
+
+where D is the change of arg(1 + L) from w = 0+ to the Nyquist frequency and k the number of
+integrators (the detour turns L by -k pi; the lower half of the circle mirrors the upper one).
+Stable: Z = 0, i.e. arg(1 + L) goes from -k 90 deg at w = 0+ to 0 at Nyquist without winding round.
+"""
+
+from __future__ import annotations
+
+import math
+from dataclasses import dataclass
+
+import numpy as np
+
+__all__ = ["NyquistResult", "nyquist"]
+
+_TOP_GAIN = 0.5  # |L| at the highest bin below this: 1 + L cannot wind round 0 on the way to Nyquist
+
+
+@dataclass(frozen=True)
+class NyquistResult:
+    """Outcome of :func:`nyquist`.
+
+    Attributes
+    ----------
+    unstable_poles : int
+        Closed-loop poles outside the unit circle (Z), or -1 if the data cannot certify it.
+    certified : bool
+        The grid reaches far enough at both ends for the count to hold.
+    reason : str
+        Why not certified (empty when certified).
+    """
+
+    unstable_poles: int
+    certified: bool
+    reason: str = ""
+
+    @property
+    def stable(self) -> bool:
+        return self.certified and self.unstable_poles == 0
+
+
+def nyquist(f_hz: np.ndarray, L: np.ndarray, integrators: int) -> NyquistResult:
+    """Count the closed-loop poles outside the unit circle from the sampled open loop.
+
+    Parameters
+    ----------
+    f_hz : numpy.ndarray
+        Ascending bin frequencies, Hz, from low (where |L| is large or its phase still that of the
+        integrators) up to near the Nyquist frequency of the velocity loop.
+    L : numpy.ndarray
+        Open loop at `f_hz`, complex (dense enough that arg(1 + L) moves less than half a turn
+        between neighbouring bins).
+    integrators : int
+        Poles of L at z = 1: 1 for a P controller on an integrating plant, 2 with the PI's integral.
+
+    Returns
+    -------
+    NyquistResult
+
+    Notes
+    -----
+    Below the lowest bin L is taken to keep its phase there while its magnitude grows to infinity
+    (the integrators dominate at w -> 0): 1 + L then runs along a ray from infinity in direction
+    arg L(f_min), without winding. Above the highest bin |L| < 0.5 is required, so 1 + L stays in the
+    right half plane up to Nyquist; otherwise the result is not certified.
+    """
+    f_hz = np.asarray(f_hz, dtype=float)
+    L = np.asarray(L, dtype=complex)
+    if integrators not in (1, 2):
+        raise ValueError(f"integrators must be 1 or 2 (got {integrators})")
+    if f_hz.ndim != 1 or f_hz.shape != L.shape or f_hz.size < 2:
+        raise ValueError("f_hz and L must be 1-D arrays of the same length >= 2")
+    if not np.all(np.isfinite(L)):
+        return NyquistResult(-1, False, "L has non-finite bins")
+    if abs(L[-1]) >= _TOP_GAIN:
+        return NyquistResult(
+            -1, False, f"|L| at the highest bin ({f_hz[-1]:.0f} Hz) is {abs(L[-1]):.2f}, not < {_TOP_GAIN}"
+        )
+    k = integrators
+    asymptote = -k * math.pi / 2
+    # w = 0+ to the lowest bin: from the asymptote to arg L(f_min) at infinite |L| (the branch of
+    # arg L nearest the asymptote), then along the ray to 1 + L(f_min).
+    phi = float(np.angle(L[0]))
+    phi += 2 * math.pi * round((asymptote - phi) / (2 * math.pi))
+    if abs(phi - asymptote) >= math.pi / 2:
+        return NyquistResult(
+            -1,
+            False,
+            f"the phase of L at the lowest bin ({math.degrees(phi):.0f} deg) is not within 90 deg of "
+            f"the integrators' {math.degrees(asymptote):.0f} deg",
+        )
+    one_plus = 1.0 + L
+    start = phi + _wrap(float(np.angle(one_plus[0])) - phi)
+    # across the bins: unwrapped phase of 1 + L
+    phase = np.unwrap(np.angle(one_plus))
+    change = start - phase[0] + float(phase[-1]) - asymptote
+    winding = (2 * change - k * math.pi) / (2 * math.pi)  # counter-clockwise turns of the whole contour
+    return NyquistResult(int(round(-winding)), True)
+
+
+def _wrap(angle: float) -> float:
+    """`angle` wrapped to (-pi, pi]."""
+    return math.pi - (math.pi - angle) % (2 * math.pi)
