@@ -246,8 +246,9 @@ def optimise(
     """
     f_hz = np.asarray(f_hz, dtype=float)
     G = np.asarray(G, dtype=complex)
-    # The search runs on every other bin (half the cost); each chain's best is judged on all of them.
-    search = slice(None, None, 2)
+    # The search runs on at most about 512 bins (every other one of an 11-bit grid); each chain's best
+    # is then judged on all of them.
+    search = slice(None, None, max(2, f_hz.size // 512))
     coarse = (
         f_hz[search],
         G[search],

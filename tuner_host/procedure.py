@@ -8,6 +8,7 @@ written to the drive -- so a replay computes bit for bit what the live session c
 from __future__ import annotations
 
 import math
+from collections.abc import Callable
 from dataclasses import dataclass, field
 
 import numpy as np
@@ -167,11 +168,13 @@ def plan_tuning(
     peaking_db: float,
     backup: dict,
     strategy: str = "paper",
+    progress: Callable[[float], None] | None = None,
 ) -> TuningPlan:
     """G = L / Kp (integral and filters off while measuring); the gain-increase effect and its lead
     fit; the lag filter by the paper's rule; a notch / low pass where a high-frequency resonance
     still limits; the PI by the peaking oval; the original tuning's prediction on the same G. Then
-    the `strategy`'s design (``STRATEGIES``) and its robustness on the varied plants."""
+    the `strategy`'s design (``STRATEGIES``) and its robustness on the varied plants. `progress`
+    is called with the optimiser's share done (0..1)."""
     if strategy not in STRATEGIES:
         raise ValueError(f"strategy must be one of {', '.join(STRATEGIES)} (got {strategy!r})")
     f = measurement.freq_hz
@@ -212,7 +215,7 @@ def plan_tuning(
             "guard_steps_db": steps,
         }
     else:
-        optimal = optimise(f, G, coherence, lead, peaking_db, paper, variants)
+        optimal = optimise(f, G, coherence, lead, peaking_db, paper, variants, progress)
         best = optimal.best
         paper_robust = optimal.paper is not None and not optimal.paper.kp_reduced
         if paper_robust and best.design.predicted.bandwidth_hz < paper.predicted.bandwidth_hz:
@@ -287,11 +290,11 @@ LOW_COHERENCE = 0.9
 
 
 def coherence_summary(measurement: LoopMeasurement, velocity_offset: float = 0.0) -> dict:
-    """How linear the measured response was: the coherence over 10..1000 Hz, and what it says.
+    """The coherence over 10..1000 Hz, and what it says.
 
-    A plant with friction or backlash excited around standstill (or a noisy one) gives a response
-    that is not a linear function of the excitation, and the coherence falls; measured at a velocity
-    offset, friction keeps its sign and the gear flanks stay in contact, and it recovers.
+    With the periodic PRBS the coherence measures how alike the periods are: noise and responses that
+    do not repeat lower it. A nonlinear but repeatable response (friction, backlash under a periodic
+    excitation) keeps it high; ``nonlinearity_check`` compares the response at two offsets for that.
     """
     f, coherence = measurement.freq_hz, measurement.coherence
     band = (f >= COHERENCE_BAND_HZ[0]) & (f <= COHERENCE_BAND_HZ[1])
@@ -315,12 +318,51 @@ def coherence_summary(measurement: LoopMeasurement, velocity_offset: float = 0.0
     )
     if low > 0.1:
         text += (
-            "; the response is not linear in the excitation here (friction or backlash around "
-            "standstill, or noise)" + ("" if velocity_offset else ": measure with a velocity offset")
+            "; the response varies from period to period (noise, or a nonlinearity that does not "
+            "repeat: stick-slip around standstill)" + ("" if velocity_offset else ": try a velocity offset")
         )
-    elif velocity_offset:
-        text += f"; at a velocity offset of {velocity_offset:g} rad/s the response is linear"
     summary["text"] = text
+    return summary
+
+
+def nonlinearity_check(
+    at_offset: LoopMeasurement, at_standstill: LoopMeasurement, velocity_offset: float
+) -> dict:
+    """The same excitation at the velocity offset and at standstill: how friction and backlash show.
+
+    A PRBS is periodic, and the response of a time-invariant system to it -- linear or not -- is
+    periodic too, so the coherence (period-to-period consistency) stays high even where friction
+    changes sign every few milliseconds. What changes is the response itself: the two loops are
+    compared in magnitude (dB) over 10..1000 Hz, the standstill one interpolated onto the other's grid.
+    """
+    f = at_offset.freq_hz
+    band = (f >= COHERENCE_BAND_HZ[0]) & (f <= COHERENCE_BAND_HZ[1])
+    db_offset = 20 * np.log10(np.abs(at_offset.L[band]))
+    db_still = np.interp(f[band], at_standstill.freq_hz, 20 * np.log10(np.abs(at_standstill.L)))
+    difference = np.abs(db_still - db_offset)
+    worst = int(np.argmax(difference))
+    summary = {
+        "velocity_offset": velocity_offset,
+        "coherence_median_offset": coherence_summary(at_offset)["median"],
+        "coherence_median_standstill": coherence_summary(at_standstill)["median"],
+        "difference_db_median": float(np.median(difference)),
+        "difference_db_max": float(difference[worst]),
+        "difference_max_hz": float(f[band][worst]),
+    }
+    summary["text"] = (
+        f"at standstill the loop differs from the one at {velocity_offset:g} rad/s by up to "
+        f"{summary['difference_db_max']:.1f} dB at {summary['difference_max_hz']:.0f} Hz (median "
+        f"{summary['difference_db_median']:.2f} dB over "
+        f"{COHERENCE_BAND_HZ[0]:g}-{COHERENCE_BAND_HZ[1]:g} Hz); "
+        f"the coherence is {summary['coherence_median_standstill']:.3f} at standstill and "
+        f"{summary['coherence_median_offset']:.3f} at the offset"
+        + (
+            ": the periodic PRBS makes even a nonlinear response repeat each period, so the coherence "
+            "does not show the friction and backlash; the change of the response does"
+            if summary["difference_db_max"] > 1.0
+            else ": the response does not depend on the offset (no nonlinearity to speak of)"
+        )
+    )
     return summary
 
 

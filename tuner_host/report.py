@@ -752,6 +752,9 @@ def _html_sections(report: Mapping[str, Any]) -> list[str]:
         mrows.append(["Bins with coherence < 0.9", f"{int(np.sum(coh < 0.9))} of {coh.size}"])
     for k, v in (meas.get("excitation") or {}).items():
         mrows.append([f"Excitation {k}", _value_text(v)])
+    coherence = report.get("coherence") or {}
+    if coherence.get("text"):
+        mrows.append(["Linearity", str(coherence["text"])])
     parts.append("<h2>Measurement</h2>\n" + _table(("Item", "Value"), mrows, num_from=9))
 
     before_params = _get(report, "before", "params") or {}
@@ -765,9 +768,73 @@ def _html_sections(report: Mapping[str, Any]) -> list[str]:
             "<h2>Drive parameters</h2>\n" + _table(("Parameter", "Before", "After", ""), prow, num_from=9)
         )
 
+    parts += _strategy_sections(report)
+
     messages = report.get("messages") or []
     items = "".join(f"<li>{_e(m)}</li>" for m in messages) or "<li>none</li>"
     parts.append(f'<h2>Messages</h2>\n<ul class="messages">{items}</ul>')
+    return parts
+
+
+def _robustness_text(robustness: Mapping[str, Any] | None) -> str:
+    if not isinstance(robustness, Mapping):
+        return "-"
+    worst = _fmt(robustness.get("worst_peaking_db"), "{:.2f}", "dB")
+    text = f"worst {worst} ({robustness.get('worst_variant')})"
+    return text + ("" if robustness.get("all_stable", True) else ", a variant unstable")
+
+
+def _strategy_sections(report: Mapping[str, Any]) -> list[str]:
+    """The strategy's decisions, its robustness and the paper's design on the same data."""
+    strategy = report.get("strategy")
+    if not isinstance(strategy, Mapping):
+        return []
+    robustness = strategy.get("robustness") or {}
+    paper = strategy.get("paper") or {}
+    rows = [
+        ["Strategy", _value_text(strategy.get("strategy"))],
+        ["Result on J_L and c +-20 %", _robustness_text(robustness)],
+        ["Robust (within 1 dB of the target, all stable)", _value_text(robustness.get("holds"))],
+        [
+            "Paper's design on the same data",
+            f"{_fmt(_get(paper, 'predicted', 'bandwidth_hz'), '{:.1f}', 'Hz')}, "
+            f"{_filters_text(paper.get('filters')) or 'no filters'}; "
+            f"{_robustness_text(paper.get('robustness'))}",
+        ],
+    ]
+    inertia = strategy.get("inertia")
+    if isinstance(inertia, Mapping):
+        band = inertia.get("band_hz") or [None, None]
+        rows += [
+            [
+                "Total inertia",
+                f"{_fmt(inertia.get('J_total'), '{:.4g}', 'kg m^2')} "
+                f"({_fmt(inertia.get('ratio'), '{:.2f}')} x J_M)",
+            ],
+            [
+                "Inertia band",
+                f"{_fmt(band[0], '{:.1f}')}-{_fmt(band[1], '{:.1f}', 'Hz')}, {inertia.get('bins')} bins",
+            ],
+            ["Stability guard", f"{inertia.get('guard_steps_db')} dB below the rigid rule"],
+        ]
+    parts = ["<h2>Strategy</h2>\n" + _table(("Item", "Value"), rows, num_from=9)]
+    optimal = strategy.get("optimal")
+    if isinstance(optimal, Mapping) and optimal.get("tried"):
+        trows = [
+            [
+                str(r.get("chain")),
+                _filters_text(r.get("filters")) or "-",
+                _fmt(r.get("bandwidth_hz"), "{:.1f}", "Hz"),
+                _fmt(r.get("clear_bandwidth_hz"), "{:.1f}", "Hz"),
+                _fmt(r.get("robust_worst_peaking_db"), "{:.2f}", "dB"),
+                "yes" if r.get("kp_lowered_for_robustness") else "",
+            ]
+            for r in optimal["tried"]
+        ]
+        parts.append(
+            "<h2>Optimiser: best of each chain</h2>\n"
+            + _table(("Chain", "Filters", "-3 dB", "-2.5 dB", "Worst varied", "Lowered"), trows, num_from=2)
+        )
     return parts
 
 
@@ -824,7 +891,13 @@ def console_table(report: dict) -> Table:
         caption += " (the drive keeps the original parameters)"
     elif outcome == "dry_run":
         caption += " (nothing written to the drive)"
-    table = Table(title=f"Velocity loop, node {report.get('node_id', '?')}", caption=caption)
+    strategy = report.get("strategy") or {}
+    if strategy.get("robustness"):
+        caption += f"; J_L and c +-20 %: {_robustness_text(strategy['robustness'])}"
+    title = f"Velocity loop, node {report.get('node_id', '?')}"
+    if strategy.get("strategy"):
+        title += f", strategy {strategy['strategy']}"
+    table = Table(title=title, caption=caption)
     table.add_column("Quantity", style="bold")
     for n in names:
         table.add_column(n.capitalize(), justify="right")

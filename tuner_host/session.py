@@ -38,6 +38,7 @@ from drive_emulator.timing import TS_V
 
 from .capture import StreamCapture
 from .client import DriveClient, DriveError, wait_until
+from .frf import LoopMeasurement
 from .pi_design import PIDesign, predict
 from .procedure import (
     N_FILTER_SLOTS,
@@ -53,6 +54,7 @@ from .procedure import (
     estimate,
     judge_verification,
     looks_stable,
+    nonlinearity_check,
     plan_tuning,
     resolution_bits,
     set_report_result,
@@ -129,6 +131,7 @@ class SessionState:
     backup: dict = field(default_factory=dict)
     messages: list[str] = field(default_factory=list)
     captures: dict[str, Capture] = field(default_factory=dict)
+    standstill: LoopMeasurement | None = None
 
 
 def _quantise_amplitude(amplitude: float) -> float:
@@ -245,7 +248,8 @@ class TuningSession:
 
         # 3. filter, 4. PI
         self.progress("fit", 0.0)
-        plan = plan_tuning(measurement, kp_meas, motor, o.peaking_db, self.state.backup, o.strategy)
+        # the paper's analysis first: its lead fit says whether a finer grid is needed
+        plan = plan_tuning(measurement, kp_meas, motor, o.peaking_db, self.state.backup)
         needed = resolution_bits(plan, bits)
         if needed > bits:
             # the lowest resonance needs a finer frequency grid (about a tenth of its frequency)
@@ -256,7 +260,17 @@ class TuningSession:
             bits = needed
             capture = self._capture("open_loop", amplitude, bits, periods=o.periods)
             measurement = estimate(capture)
-            plan = plan_tuning(measurement, kp_meas, motor, o.peaking_db, self.state.backup, o.strategy)
+            plan = None
+        if plan is None or o.strategy != "paper":
+            plan = plan_tuning(
+                measurement,
+                kp_meas,
+                motor,
+                o.peaking_db,
+                self.state.backup,
+                o.strategy,
+                lambda share: self.progress(o.strategy, share),
+            )
         self.state.messages.append(coherence_summary(measurement, o.velocity_offset)["text"])
         paper_says = "filter choice" if o.strategy == "paper" else "the paper's filter choice"
         self.state.messages.append(f"{paper_says}: {plan.choice.order} ({plan.choice.reason})")
@@ -269,6 +283,10 @@ class TuningSession:
         self.progress("PI design", 1.0)
         result = plan.result
         report = self._report_skeleton(identity, motor, measurement, kp_meas, amplitude, bits, plan)
+        if self.state.standstill is not None:
+            check = nonlinearity_check(measurement, self.state.standstill, o.velocity_offset)
+            report["nonlinearity"] = check
+            self.state.messages.append(check["text"])
         self._report = report
         if o.dry_run:
             self._set_result(report, result)
@@ -367,9 +385,13 @@ class TuningSession:
     def _excitation_spec(self, amplitude: float, bits: int) -> ExcitationSpec:
         return ExcitationSpec(kind="prbs", amplitude=amplitude, prbs_bits=bits, prbs_divider=1)
 
-    def _capture(self, name: str, amplitude: float, bits: int, periods: int) -> Capture:
-        """Run at least `periods` + 1 PRBS periods at the velocity command and capture the stream."""
+    def _capture(
+        self, name: str, amplitude: float, bits: int, periods: int, velocity_offset: float | None = None
+    ) -> Capture:
+        """Run at least `periods` + 1 PRBS periods at the velocity command and capture the stream
+        (at the session's velocity offset unless `velocity_offset` is given)."""
         c, o = self.client, self.options
+        offset = o.velocity_offset if velocity_offset is None else velocity_offset
         spec = self._excitation_spec(amplitude, bits)
         n = (1 << bits) - 1
         c.set_many(
@@ -379,7 +401,7 @@ class TuningSession:
                 "excitation.prbs_bits": bits,
                 "excitation.prbs_divider": 1,
                 "excitation.amplitude": amplitude,
-                "excitation.velocity_offset": o.velocity_offset,
+                "excitation.velocity_offset": offset,
                 "excitation.max_duration_s": (periods + 3) * n * TS_V + 5.0,
             }
         )
@@ -454,12 +476,23 @@ class TuningSession:
             if good or headroom < 1.25:
                 break
             amplitude = _quantise_amplitude(amplitude * min(grow, headroom / 1.2))
-        # resolution: about a tenth of the lowest resonance
+        if o.velocity_offset:
+            self._measure_at_standstill(amplitude, bits)
         self.progress("measure", 0.8)
         capture = self._capture("open_loop", amplitude, bits, periods=o.periods)
         measurement = estimate(capture)
         self.progress("measure", 1.0)
         return measurement, amplitude, bits
+
+    def _measure_at_standstill(self, amplitude: float, bits: int) -> None:
+        """The same excitation once without the velocity offset (compared after the final
+        measurement: how a nonlinearity around standstill changes the response, for the report)."""
+        try:
+            capture = self._capture("standstill", amplitude, bits, periods=2, velocity_offset=0.0)
+        except _ExcitationEnded as ended:
+            self.state.messages.append(f"at standstill the excitation hit the {ended.reason} limit")
+            return
+        self.state.standstill = estimate(capture)
 
     # ------------------------------------------------------------------ writing and verification
     def _write_result(self, plan: TuningPlan, result: PIDesign) -> None:
