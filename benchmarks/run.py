@@ -201,8 +201,9 @@ def tuning_run(stem: str, strategy: str, options: dict) -> dict:
             try:
                 report = session.run()
             except TuningError as error:
-                report = json.loads((Path(scratch) / "r" / "report.json").read_text())
-                report["error"] = str(error)
+                if session.report is None:  # failed before anything was measured
+                    raise
+                report = {**session.report, "error": str(error)}
             finally:
                 client.close()
             report.setdefault("timing", {"wall_s": time.monotonic() - start, "drive_time_s": float("nan")})

@@ -71,23 +71,15 @@ def test_nyquist_count_equals_closed_loop_roots(
     assert result.unstable_poles == unstable_roots(num, den)
 
 
-@pytest.mark.parametrize(
-    ("crossover_hz", "expected_unstable"),
-    [(50.0, 0), (300.0, 0), (3000.0, None)],  # None: more than zero (too much gain for the delays)
-)
-def test_rigid_loop_becomes_unstable_with_gain(crossover_hz: float, expected_unstable: int | None) -> None:
+@pytest.mark.parametrize(("crossover_hz", "expected_unstable"), [(50.0, 0), (300.0, 0), (450.0, 2)])
+def test_rigid_loop_becomes_unstable_with_gain(crossover_hz: float, expected_unstable: int) -> None:
+    # two ticks of delay: past about 400 Hz crossover a complex pair leaves the unit circle
     J = 1.5e-4
-    num, den = discrete_loop(J, 0.0, 0.0, 0.0, 2 * math.pi * crossover_hz * J, 0.01, 1)
-    f = F_GRID
-    L = response(num, den, f)
-    if abs(L[-1]) >= 0.5:  # the high gain breaks the top-end condition: scale it into view instead
-        pytest.skip("not certifiable on this grid")
-    result = nyquist(f, L, 2)
+    num, den = discrete_loop(J, 0.0, 0.0, 0.0, 2 * math.pi * crossover_hz * J, 0.01, 2)
+    result = nyquist(F_GRID, response(num, den, F_GRID), 2)
     assert result.certified
-    roots = unstable_roots(num, den)
-    assert result.unstable_poles == roots
-    if expected_unstable is not None:
-        assert roots == expected_unstable
+    assert result.unstable_poles == unstable_roots(num, den) == expected_unstable
+    assert result.stable == (expected_unstable == 0)
 
 
 def test_conditionally_stable_loop_that_margins_misjudge() -> None:

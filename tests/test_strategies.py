@@ -211,3 +211,51 @@ def test_nyquist_rejects_what_margins_alone_would_pass() -> None:
     L = 1.5 * plant_response(plant, f)
     assert not nyquist(f, L, 1).stable
     assert math.isfinite(float(np.max(np.abs(L))))
+
+
+# ------------------------------------------------------------------------------ verification amplitude
+def _measured_peak_db(
+    plant: Plant, kp: float, tn: float, notch: dict, amplitude: float
+) -> tuple[float, float]:
+    """Closed-loop PRBS measurement with the offline firmware: measured and analytic max |T|, dB."""
+    from drive_emulator.filters import FilterSpec
+    from drive_emulator.model import open_loop_response
+    from drive_emulator.simulate import simulate
+    from tuner_host.frf import estimate_loop, regenerate_excitation
+
+    n = 2047
+    spec = ExcitationSpec(kind="prbs", amplitude=amplitude, prbs_bits=11, prbs_divider=1)
+    settings = {
+        "excitation.kind": "prbs",
+        "excitation.amplitude": amplitude,
+        "excitation.prbs_bits": 11,
+        "excitation.prbs_divider": 1,
+        "excitation.max_duration_s": 6 * n * 2.5e-4 + 1.0,
+        "velocity_loop.Kp": kp,
+        "velocity_loop.Tn": tn,
+        **{f"filter1.{k}": v for k, v in notch.items()},
+    }
+    s = simulate(plant, 6 * n * 2.5e-4, settings, seed=1).signals
+    x = regenerate_excitation(spec, s.tick, int(s.tick[0]))
+    m = estimate_loop(s.tick, s.e, s.v, x, n, excited_bins(spec), int(s.tick[0]))
+    L = open_loop_response(plant, kp, tn, [FilterSpec().with_changes(**notch)], m.freq_hz)
+    return peak_db(m.L), peak_db(L)
+
+
+def test_verification_amplitude_keeps_the_current_loop_out_of_its_voltage_clamp() -> None:
+    # A notch design of high gain on the belt drive: without a lag filter every PRBS edge is a large
+    # current step. At the session's bound the measured loop is the linear one; at 3 x the bound the
+    # current loop slews at its voltage clamp and the "measured" peaking is far off.
+    from drive_emulator.filters import FilterSpec
+    from tuner_host.pi_design import PIDesign
+    from tuner_host.session import verification_slew_bound
+
+    plant = _plant("montech-belt")
+    notch = {"type": "notch", "fN": 155.0, "Dz": 0.076, "Dp": 0.8}
+    kp, tn = 0.295, 0.0485
+    design = PIDesign(kp, tn, (FilterSpec().with_changes(**notch),), np.zeros(1), None, kp)
+    bound = verification_slew_bound(MotorData.from_plant(plant), design)
+    measured, analytic = _measured_peak_db(plant, kp, tn, notch, bound)
+    assert measured == pytest.approx(analytic, abs=0.3)
+    measured_big, _ = _measured_peak_db(plant, kp, tn, notch, 3 * bound)
+    assert measured_big > analytic + 1.0

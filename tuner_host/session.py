@@ -34,10 +34,12 @@ import numpy as np
 
 from drive_emulator.excitation import ExcitationSpec
 from drive_emulator.filters import FILTER_FIELDS, FilterSpec
+from drive_emulator.model import filter_chain_response
 from drive_emulator.timing import TS_V
 
 from .capture import StreamCapture
 from .client import DriveClient, DriveError, wait_until
+from .fit import MotorData
 from .frf import LoopMeasurement
 from .pi_design import PIDesign, predict
 from .procedure import (
@@ -68,6 +70,25 @@ STREAM_STALL_S = 10.0  # no stream frame for this long during a measurement: the
 MIN_AMPLITUDE_QUANTA = 400  # the measurement amplitude floor, in quanta of the velocity estimate
 VERIFY_ATTEMPTS = 3  # verifications (each after a 1 dB back-off) before the session rolls back
 INERTIA_ATTEMPTS = 6  # the inertia baseline steps its stiffness down like a vendor's tuner
+
+
+VOLTAGE_SHARE = 0.6  # share of the current loop's voltage clamp a verification's current step may use
+
+
+def verification_slew_bound(motor: MotorData, result: PIDesign) -> float:
+    """Largest PRBS amplitude at the velocity command, rad/s, whose current steps stay linear.
+
+    A PRBS edge moves the velocity error by twice the amplitude, and the current command by Kp times
+    that through the filters' high-frequency gain (from -i to +i: twice the current peak). The current
+    PI (its gain 2 pi f_c L, as the drive designs it) asks for that step times its gain in volts; past
+    the clamp dc_bus / sqrt(3) the current slews instead and the measured loop is no longer the linear
+    one. The bound keeps the step within `VOLTAGE_SHARE` of the clamp.
+    """
+    kp_current = 2 * math.pi * motor.current_loop_hz * motor.L
+    v_clamp = motor.dc_bus_v / math.sqrt(3)
+    f_high = np.linspace(0.25 / TS_V, 0.5 / TS_V, 64)
+    hf_gain = float(np.max(np.abs(filter_chain_response(result.filters, f_high))))
+    return VOLTAGE_SHARE * v_clamp / (kp_current * 2 * 2 * result.Kp * max(hf_gain, 1e-6))
 
 
 class TuningError(RuntimeError):
@@ -181,6 +202,11 @@ class TuningSession:
         self._drive_ticks_used = 0
         self._report: dict | None = None
         self._committed = False
+
+    @property
+    def report(self) -> dict | None:
+        """The session's report so far (also after a rollback: what was measured and why)."""
+        return self._report
 
     # ------------------------------------------------------------------ top level
     def run(self) -> dict:
@@ -521,10 +547,15 @@ class TuningSession:
     def _verify(self, result: PIDesign, amplitude: float, bits: int):
         """Measure the new loop and a small velocity step."""
         self.progress("verify", 0.0)
-        # the same amplitude, unless the higher gain would draw more than the current share from it
+        # the same amplitude, unless the higher gain would draw more than the current share from it,
+        # or its current steps would run the current loop into its voltage clamp
         i_limit = float(self.client.get("limits.current"))
         amplitude_v = _quantise_amplitude(
-            min(amplitude, self.options.current_share * i_limit / (2 * result.Kp))
+            min(
+                amplitude,
+                self.options.current_share * i_limit / (2 * result.Kp),
+                verification_slew_bound(self.client.motor_data(), result),
+            )
         )
         capture = self._capture("verify", amplitude_v, bits, periods=self.options.periods)
         measurement = estimate(capture)
