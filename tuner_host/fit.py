@@ -31,6 +31,7 @@ __all__ = [
     "gain_increase_effect",
     "motor_only_response",
     "propose_hf_filter",
+    "resonance_peaks",
 ]
 
 _F_BOUNDS_HZ = (1.0, 1800.0)
@@ -334,6 +335,23 @@ def _clear_bandwidth(f_hz: np.ndarray, L: np.ndarray, level_db: float = -2.5) ->
     return float(f_hz[below[0] + 1]) if below.size else float("nan")
 
 
+def resonance_peaks(
+    f_hz: np.ndarray,
+    G: np.ndarray,
+    coherence: np.ndarray | None,
+    filters: Sequence[FilterSpec] = (),
+    min_prominence_db: float = 3.0,
+    min_coherence: float = 0.5,
+) -> tuple[np.ndarray, np.ndarray]:
+    """Resonances: the prominent local peaks of |G F| f (the rigid body's integrator divided out)
+    over the bins with coherence >= `min_coherence`; their frequencies (Hz) and prominences (dB)."""
+    coh = np.ones(f_hz.shape) if coherence is None else np.asarray(coherence, dtype=float)
+    ok = coh >= min_coherence
+    y = 20 * np.log10(np.abs(G[ok] * filter_chain_response(tuple(filters), f_hz[ok])) * f_hz[ok])
+    peaks, properties = find_peaks(y, prominence=min_prominence_db)
+    return f_hz[ok][peaks], properties["prominences"]
+
+
 def propose_hf_filter(
     f_hz: np.ndarray,
     G: np.ndarray,
@@ -378,14 +396,9 @@ def propose_hf_filter(
     f_hz = np.asarray(f_hz, dtype=float)
     G = np.asarray(G, dtype=complex)
     filters = tuple(filters)
-    coh = np.ones(f_hz.shape) if coherence is None else np.asarray(coherence, dtype=float)
-    ok = coh >= min_coherence
-    y = 20 * np.log10(np.abs(G[ok] * filter_chain_response(filters, f_hz[ok])) * f_hz[ok])
-    peaks, properties = find_peaks(y, prominence=min_prominence_db)
-    if peaks.size == 0:
+    f_peaks, prominence = resonance_peaks(f_hz, G, coherence, filters, min_prominence_db, min_coherence)
+    if f_peaks.size == 0:
         return None
-    f_peaks = f_hz[ok][peaks]
-    prominence = properties["prominences"]
     # The first resonance is the lag filter's business (its fZ is the fitted resonance fP).
     lag_fz = [spec.fZ for spec in filters if spec.type in ("lag1", "lag2")]
     above = f_peaks > 1.5 * max(lag_fz) if lag_fz else np.ones(f_peaks.shape, dtype=bool)

@@ -28,8 +28,8 @@ import numpy as np
 from scipy.optimize import minimize_scalar
 
 from .fit import MotorData, motor_only_response
-from .pi_design import PIDesign, design_pi, predict
-from .stability import nyquist
+from .pi_design import PIDesign, design_pi, predict, rescaled
+from .stability import integrators, nyquist
 
 __all__ = ["InertiaEstimate", "estimate_inertia", "inertia_design", "stiffness_step"]
 
@@ -140,9 +140,7 @@ def estimate_inertia(
 def stiffness_step(design: PIDesign, f_hz: np.ndarray, G: np.ndarray, steps: int = 1) -> PIDesign:
     """`design` with Kp lower and Tn longer by `steps` times 1 dB, predicted again on G."""
     scale = 10 ** (-STEP_DB * steps / 20)
-    kp, tn = design.Kp * scale, design.Tn / scale if design.Tn > 0 else 0.0
-    L, metrics = predict(f_hz, G, kp, tn, design.filters)
-    return PIDesign(kp, tn, design.filters, L, metrics, design.kp_only)
+    return rescaled(design, f_hz, G, scale, 1 / scale)
 
 
 def inertia_design(
@@ -165,7 +163,7 @@ def inertia_design(
     L, metrics = predict(f_hz, G, rigid.Kp, rigid.Tn, ())
     design = PIDesign(rigid.Kp, rigid.Tn, (), L, metrics, rigid.kp_only)
     steps = 0
-    while not nyquist(f_hz, design.L, 2 if design.Tn > 0 else 1).stable:
+    while not nyquist(f_hz, design.L, integrators(design.Tn)).stable:
         steps += 1
         if steps > _MAX_GUARD_STEPS:
             raise ValueError(f"no stable rigid-body gain within {_MAX_GUARD_STEPS} dB of the rule's")

@@ -28,12 +28,11 @@ from dataclasses import dataclass, field
 
 import numpy as np
 from scipy.optimize import minimize
-from scipy.signal import find_peaks
 
 from drive_emulator.filters import FilterSpec
 
-from .fit import LeadFit
-from .pi_design import PIDesign, design_pi, peak_db, predict
+from .fit import LeadFit, resonance_peaks
+from .pi_design import PIDesign, design_pi, peak_db, rescaled
 from .robustness import PlantVariant, Robustness, assess
 from .stability import nyquist
 
@@ -87,10 +86,9 @@ def robust_design(
     ok = np.ones(f_hz.shape, bool) if coherence is None else np.asarray(coherence) >= 0.5
 
     def lowered(scale: float) -> PIDesign:
-        tn = design.Tn / scale if design.Tn > 0 else 0.0
-        L, metrics = predict(f_hz, G, design.Kp * scale, tn, design.filters)
-        metrics = dataclasses.replace(metrics, peaking_db=peak_db(L, ok))
-        return PIDesign(design.Kp * scale, tn, design.filters, L, metrics, design.kp_only)
+        candidate = rescaled(design, f_hz, G, scale, 1 / scale)
+        metrics = dataclasses.replace(candidate.predicted, peaking_db=peak_db(candidate.L, ok))
+        return dataclasses.replace(candidate, predicted=metrics)
 
     def robust(candidate: PIDesign) -> bool:
         return candidate.predicted.peaking_db <= peaking_db + 1e-3 and assess(
@@ -131,12 +129,9 @@ class OptimalResult:
 def _resonances_hz(
     f_hz: np.ndarray, G: np.ndarray, coherence: np.ndarray | None, limit: int = 2
 ) -> list[float]:
-    """The most prominent peaks of |G| f (the rigid body's integrator divided out), Hz."""
-    ok = np.ones(f_hz.shape, bool) if coherence is None else np.asarray(coherence) >= 0.5
-    y = 20 * np.log10(np.abs(G[ok]) * f_hz[ok])
-    peaks, props = find_peaks(y, prominence=3.0)
-    order = np.argsort(props["prominences"])[::-1][:limit]
-    return [float(f_hz[ok][peaks[i]]) for i in order if _F_LO < f_hz[ok][peaks[i]] < _F_HI]
+    """The `limit` most prominent resonances of the measured G inside the filters' range, Hz."""
+    f_peaks, prominence = resonance_peaks(f_hz, G, coherence)
+    return [float(f) for f in f_peaks[np.argsort(prominence)[::-1][:limit]] if _F_LO < f < _F_HI]
 
 
 # Each chain: a builder from a parameter vector, the start vector, and the bounds.

@@ -20,7 +20,7 @@ from drive_emulator.filters import FilterSpec
 from drive_emulator.model import LoopMetrics, filter_chain_response, loop_metrics, pi_response
 from drive_emulator.timing import TS_V
 
-__all__ = ["PIDesign", "design_pi", "peak_db", "predict"]
+__all__ = ["PIDesign", "design_pi", "peak_db", "predict", "rescaled"]
 
 _TOL_DB = 1e-4  # bisection target accuracy on the peaking, dB (well inside the 1e-3 dB promise)
 
@@ -80,6 +80,17 @@ def predict(
     f_hz = np.asarray(f_hz, dtype=float)
     L = pi_response(Kp, Tn, f_hz) * filter_chain_response(tuple(filters), f_hz) * np.asarray(G)
     return L, loop_metrics(f_hz, L)
+
+
+def rescaled(
+    design: PIDesign, f_hz: np.ndarray, G: np.ndarray, kp_factor: float, tn_factor: float = 1.0
+) -> PIDesign:
+    """`design` with Kp times `kp_factor` and Tn times `tn_factor` (Tn = 0 stays off), filters kept,
+    predicted again on `G` (a back-off, a stiffness step)."""
+    kp = design.Kp * kp_factor
+    tn = design.Tn * tn_factor if design.Tn > 0 else 0.0
+    L, metrics = predict(f_hz, G, kp, tn, design.filters)
+    return PIDesign(kp, tn, design.filters, L, metrics, design.kp_only)
 
 
 def peak_db(L: np.ndarray, mask: np.ndarray | None = None) -> float:

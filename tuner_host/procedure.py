@@ -33,7 +33,7 @@ from .fit import (
 from .frf import LoopMeasurement, estimate_loop, regenerate_excitation
 from .inertia import estimate_inertia, inertia_design, stiffness_step
 from .optimal import optimise
-from .pi_design import PIDesign, design_pi, predict
+from .pi_design import PIDesign, design_pi, predict, rescaled
 from .robustness import PlantVariant, assess, plant_variants
 from .stability import nyquist
 
@@ -388,9 +388,7 @@ def back_off(plan: TuningPlan, result: PIDesign) -> PIDesign:
     lowers its stiffness: Kp down and Tn up by 1 dB)."""
     if plan.strategy == "inertia":
         return stiffness_step(result, plan.freq_hz, plan.G)
-    kp = result.Kp * 10 ** (-BACK_OFF_DB / 20)
-    L, metrics = predict(plan.freq_hz, plan.G, kp, result.Tn, result.filters)
-    return PIDesign(kp, result.Tn, result.filters, L, metrics, result.kp_only)
+    return rescaled(result, plan.freq_hz, plan.G, 10 ** (-BACK_OFF_DB / 20))
 
 
 def step_from_frames(frames: np.ndarray, stream_start: int, size: float, settle_ticks: int) -> dict:

@@ -40,6 +40,7 @@ from .procedure import (
     set_report_result,
     step_from_frames,
 )
+from .stability import integrators
 
 SDO_REQUEST, SDO_RESPONSE = 0x600, 0x580
 SESSION_OPEN, SESSION_COMMIT, SESSION_ABORT = 1, 2, 3
@@ -419,8 +420,9 @@ def replay_session(
     verdict = None
     for i, (m, c) in enumerate(verifications):
         verified = estimate(c)
-        integrators = 2 if float(m.settings.get("velocity_loop.Tn", 0.0)) > 0 else 1
-        verdict = judge_verification(verified, peaking_db, integrators)
+        verdict = judge_verification(
+            verified, peaking_db, integrators(float(m.settings.get("velocity_loop.Tn", 0.0)))
+        )
         later_steps = [s for s in steps if s.position > m.position]
         step = None
         if later_steps:

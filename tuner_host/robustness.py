@@ -30,7 +30,7 @@ from drive_emulator.model import filter_chain_response, pi_response
 from .fit import LeadFit, MotorData, fit_lead, motor_only_response
 from .inertia import estimate_inertia
 from .pi_design import PIDesign, peak_db
-from .stability import nyquist
+from .stability import integrators, nyquist
 
 __all__ = ["PlantVariant", "Robustness", "assess", "plant_variants"]
 
@@ -195,11 +195,10 @@ def assess(
     ok = np.ones(f_hz.shape, bool) if coherence is None else np.asarray(coherence) >= min_coherence
     controller = pi_response(design.Kp if kp is None else kp, design.Tn, f_hz)
     controller = controller * filter_chain_response(design.filters, f_hz)
-    integrators = 2 if design.Tn > 0 else 1
     peaks, stable = {}, True
     for variant in variants:
         L = controller * variant.G
-        if nyquist(f_hz, L, integrators).stable:
+        if nyquist(f_hz, L, integrators(design.Tn)).stable:
             peaks[variant.name] = peak_db(L, ok)
         else:
             peaks[variant.name], stable = math.inf, False

@@ -62,6 +62,7 @@ from .procedure import (
     set_report_result,
     step_from_frames,
 )
+from .stability import integrators
 
 # excitation amplitudes exactly representable in REAL32, so host and drive agree
 AMPLITUDE_QUANTUM = 1.0 / 64.0
@@ -202,6 +203,7 @@ class TuningSession:
         self._drive_ticks_used = 0
         self._report: dict | None = None
         self._committed = False
+        self._motor: MotorData | None = None  # the drive's motor data, read once at connect
 
     @property
     def report(self) -> dict | None:
@@ -255,7 +257,7 @@ class TuningSession:
         self._session_open = True
         self.state.backup = c.read_all()
         self._tick_start = c.status().tick
-        motor = c.motor_data()
+        motor = self._motor = c.motor_data()
         self._write_json("params_before.json", self.state.backup)
         self.progress("connect", 1.0)
 
@@ -367,7 +369,7 @@ class TuningSession:
         capture = self._capture("present", amplitude, o.prbs_bits, periods=o.periods)
         measurement = estimate(capture)
         verdict = judge_verification(
-            measurement, o.peaking_db, 2 if float(backup["velocity_loop.Tn"]) > 0 else 1
+            measurement, o.peaking_db, integrators(float(backup["velocity_loop.Tn"]))
         )
         self.progress("measure", 0.7)
         step = self._step()
@@ -537,7 +539,7 @@ class TuningSession:
         steps.append(("Tn", {"velocity_loop.Tn": result.Tn}, result.Kp, result.Tn, result.filters))
         for name, _, kp, tn, filters in steps:
             L, metrics = predict(plan.freq_hz, plan.G, kp, tn, filters)
-            if not looks_stable(plan.freq_hz, L, metrics, 2 if tn > 0 else 1):
+            if not looks_stable(plan.freq_hz, L, metrics, integrators(tn)):
                 raise TuningError(f"writing {name} would pass through a loop predicted unstable: {metrics}")
         for i, (_, values, *_) in enumerate(steps):
             self.progress("write", i / len(steps))
@@ -554,12 +556,12 @@ class TuningSession:
             min(
                 amplitude,
                 self.options.current_share * i_limit / (2 * result.Kp),
-                verification_slew_bound(self.client.motor_data(), result),
+                verification_slew_bound(self._motor, result),
             )
         )
         capture = self._capture("verify", amplitude_v, bits, periods=self.options.periods)
         measurement = estimate(capture)
-        verdict = judge_verification(measurement, self.options.peaking_db, 2 if result.Tn > 0 else 1)
+        verdict = judge_verification(measurement, self.options.peaking_db, integrators(result.Tn))
         self.progress("verify", 0.7)
         step = self._step()
         self.progress("verify", 1.0)

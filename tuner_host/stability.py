@@ -23,9 +23,14 @@ from dataclasses import dataclass
 
 import numpy as np
 
-__all__ = ["NyquistResult", "nyquist"]
+__all__ = ["NyquistResult", "integrators", "nyquist"]
 
 _TOP_GAIN = 0.5  # |L| at the highest bin below this: 1 + L cannot wind round 0 on the way to Nyquist
+
+
+def integrators(tn_s: float) -> int:
+    """Poles at z = 1 of the velocity loop: the rigid body's, and the PI's when Tn > 0 (s)."""
+    return 2 if tn_s > 0 else 1
 
 
 @dataclass(frozen=True)
