@@ -320,7 +320,7 @@ def _long_run_child(duration_s: float, progress_every_s: float = PROGRESS_EVERY_
         time.sleep(0.2)  # the frames still queued reach the receiver
         stats = drive.pacing_stats
         sent = drive.node.frames_sent
-        full = drive.node.send_buffer_full
+        full = drive.node.frames_lost
     finally:
         stop.set()
         drive.stop()

@@ -7,6 +7,7 @@
 - real-time pacing held for a while (default 60 s): tick-chunk overruns and start-lateness percentiles;
 - the 4 kHz CAN stream in real time, stream decoding (numpy and cantools), the host's FRF and fit time
   for a 60 s capture, and the peak memory of a 10-minute real-time run (``benchmarks.perf``).
+- replay time and peak memory of 0.1, 0.3 and 1 GB session logs (``benchmarks.replay_scaling``).
 """
 
 from __future__ import annotations
@@ -133,7 +134,7 @@ def can_stream(duration_s: float) -> dict:
         time.sleep(0.2)
         stats = drive.pacing_stats
         sent = drive.node.frames_sent
-        full = drive.node.send_buffer_full
+        full = drive.node.frames_lost
     finally:
         stop.set()
         drive.stop()
@@ -349,6 +350,7 @@ def main() -> int:
     from tuner_host.procedure import STRATEGIES
 
     from .perf import frf_and_fit_time, long_realtime_run
+    from .replay_scaling import measure as replay_scaling
 
     parser = argparse.ArgumentParser(description=__doc__.splitlines()[0])
     parser.add_argument("--runs", type=int, default=5, help="free-running runs per case")
@@ -359,6 +361,9 @@ def main() -> int:
     parser.add_argument("--long-s", type=float, default=600.0, help="real-time run for the peak memory, s")
     parser.add_argument("--strategies", default=",".join(STRATEGIES), help="comma-separated strategies")
     parser.add_argument("--out", default=str(ROOT / "bench" / "results.json"))
+    parser.add_argument(
+        "--replay-gb", default="0.1,0.3,1", help="log sizes of the replay benchmark, GB ('' skips it)"
+    )
     args = parser.parse_args()
     strategies = tuple(s for s in args.strategies.split(",") if s)
 
@@ -411,6 +416,9 @@ def main() -> int:
         "stream_decoding": decoding,
         "frf_and_fit_60s": analysis,
         "long_realtime": long_run,
+        "replay_scaling": replay_scaling(tuple(float(s) for s in args.replay_gb.split(",") if s))
+        if args.replay_gb
+        else None,
     }
     print()
     for line in matrix_table(matrix):

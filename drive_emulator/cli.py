@@ -3,9 +3,12 @@
 from __future__ import annotations
 
 import argparse
+import signal
 import sys
+import threading
 import time
-from collections.abc import Sequence
+from collections.abc import Iterator, Sequence
+from contextlib import contextmanager
 from pathlib import Path
 
 from .excitation import EXCITATION_KINDS
@@ -79,7 +82,31 @@ def _parse_axes(args: argparse.Namespace) -> list[tuple[int, str]]:
     return axes
 
 
+@contextmanager
+def _stop_requests() -> Iterator[threading.Event]:
+    """An event set by Ctrl-C (SIGINT) or SIGTERM while the block runs, instead of an exception that may
+    land anywhere (in the shutdown, too); the previous handlers are restored afterwards. Outside the
+    main thread (no signals there) the event is never set by a signal."""
+    stop = threading.Event()
+    if threading.current_thread() is not threading.main_thread():
+        yield stop
+        return
+    previous = {sig: signal.getsignal(sig) for sig in (signal.SIGINT, signal.SIGTERM)}
+    for sig in previous:
+        signal.signal(sig, lambda signum, frame: stop.set())
+    try:
+        yield stop
+    finally:
+        for sig, handler in previous.items():
+            signal.signal(sig, handler)
+
+
 def cmd_run(args: argparse.Namespace) -> int:
+    with _stop_requests() as stop:
+        return _run(args, stop)
+
+
+def _run(args: argparse.Namespace, stop: threading.Event) -> int:
     import can
 
     from .emulator import DriveEmulator, EmulatorRack
@@ -106,8 +133,7 @@ def cmd_run(args: argparse.Namespace) -> int:
             f"drive-emulator: node(s) {ids} on {args.interface}:{args.channel}; Ctrl-C stops", file=sys.stderr
         )
         started = time.monotonic()
-        while rack.error is None:
-            time.sleep(0.5)
+        while rack.error is None and not stop.wait(0.5):
             elapsed = time.monotonic() - started
             stats = rack.pacing_stats
             parts = []
@@ -120,16 +146,20 @@ def cmd_run(args: argparse.Namespace) -> int:
                 )
             bits = sum(axis.node.bits_sent for axis in axes)
             load = bits / max(elapsed, 1e-9) / args.bitrate * 100.0
+            lost = sum(axis.node.frames_lost for axis in axes)
             print(
                 "\r"
                 + " | ".join(parts)
-                + f" | bus {load:5.1f} % | overruns {stats.overruns if stats else 0}   ",
+                + f" | bus {load:5.1f} % | overruns {stats.overruns if stats else 0}"
+                + (f" | frames lost {lost}" if lost else "")
+                + "   ",
                 end="",
                 file=sys.stderr,
                 flush=True,
             )
-        raise RuntimeError(f"firmware thread stopped: {rack.error}")
-    except KeyboardInterrupt:
+        if rack.error is not None:
+            print(f"\ndrive-emulator: error: the firmware thread stopped: {rack.error}", file=sys.stderr)
+            return 1
         print("\ndrive-emulator: stopping (drives disabled)", file=sys.stderr)
         return 0
     finally:

@@ -18,10 +18,9 @@ import threading
 from pathlib import Path
 
 import can
-import canopen
 
 from .firmware import Firmware
-from .node import DriveNode
+from .node import DriveNetwork, DriveNode
 from .pacing import Pacer, PacingStats, parse_pacing
 from .plant import load_plant
 
@@ -89,7 +88,7 @@ class EmulatorRack:
         if len(set(ids)) != len(ids):
             raise ValueError(f"node ids must be distinct (got {ids})")
         self.axes = axes
-        self.network: canopen.Network | None = None
+        self.network: DriveNetwork | None = None
         self._thread: threading.Thread | None = None
         self._stop = threading.Event()
         self._pacer: Pacer | None = None
@@ -99,11 +98,11 @@ class EmulatorRack:
         scale = parse_pacing(pacing)
         for axis in self.axes:
             axis.firmware.prepare()
-        network = canopen.Network(bus)
+        network = DriveNetwork(bus, bitrate)
         network.connect()  # the bus is given: this only starts the notifier
         self.network = network
         for axis in self.axes:
-            axis.node = DriveNode(axis.firmware, axis.node_id, network, axis.param_file, bitrate)
+            axis.node = DriveNode(axis.firmware, axis.node_id, network, axis.param_file)
         for axis in self.axes:
             axis.node.boot()
         chunk = FREE_RUNNING_CHUNK_TICKS if scale is None else PACED_CHUNK_TICKS
@@ -145,5 +144,7 @@ class EmulatorRack:
                 axis.node.shutdown()
                 axis.node = None
         if self.network is not None and self.network.notifier is not None:
-            self.network.notifier.stop(1.0)  # the bus belongs to the caller: not shut down here
+            # the bus belongs to the caller: not shut down here. Wait for the receive thread to end, so
+            # that it is not inside recv() when the caller shuts the bus down
+            self.network.notifier.stop(10 * DriveNetwork.NOTIFIER_CYCLE)
         self.network = None

@@ -8,12 +8,22 @@ module adds what a servo drive does on top:
   with the CiA 301 abort code of the reason and changes nothing;
 - CiA 402 device control (``cia402``), profile velocity mode, target / actual velocity, actual current;
 - EMCY on every latched fault, with the CiA code and the error register; EMCY 0x0000 on fault reset;
-- a heartbeat consumer (0x1016) for the commissioning host: when its heartbeat stops while the drive
-  is enabled, exciting or in a commissioning session, the drive stops the excitation, restores the
-  session's snapshot and latches the fault ``host_heartbeat_lost`` (EMCY 0x8130);
-- the commissioning session (0x2100): open snapshots the tunable parameters, commit keeps, abort
-  restores;
+- only classical 11-bit data frames are CANopen for the drive (``DriveNetwork``): an extended (29-bit),
+  remote, error or FD frame never reaches NMT, SDO, the heartbeat consumer or RPDO1; in NMT STOPPED
+  SDO requests are not answered (CiA 301);
+- a heartbeat consumer (0x1016) for the commissioning host, on exactly 0x700 + producer with one data
+  byte: when its heartbeat stops, the drive stops the stream, and if it is enabled, exciting or in a
+  commissioning session, it stops the excitation, restores the session's snapshot, disables and
+  latches the fault ``host_heartbeat_lost`` (EMCY 0x8130);
+- the commissioning session (0x2100): open (only with the watchdog armed, and not while one is open)
+  snapshots the tunable parameters and makes the 0x1016 producer its owner (sub 3), who alone the
+  watchdog then watches (0x1016 is locked); commit keeps, abort restores;
 - the sample stream (0x2120, frames of ``stream``) and TPDO1 (statusword, velocity actual);
+- the heartbeat producer (0x1017) on the drive's own timer: the firmware thread sends it, no cyclic
+  task of the bus;
+- a transmit path that never drops a frame because the transmit queue is full: the firmware thread
+  waits for the bus (the drive's clock lags; the waits are counted), and gives frames up only when the
+  bus stays unusable for ``BUS_UNUSABLE_S``;
 - store (0x1010 "save") and restore defaults (0x1011 "load") to a parameter file, written atomically.
 
 Received frames are handled on python-can's notifier thread; they reach the firmware through its lock,
@@ -31,10 +41,13 @@ import tempfile
 import threading
 import time
 from collections.abc import Callable
+from dataclasses import dataclass
 from pathlib import Path
 
 import can
 import canopen
+from canopen.network import MessageListener
+from canopen.nmt import NmtSlave
 from canopen.sdo import SdoAbortedError, SdoServer
 from canopen.sdo.constants import (
     ABORT_GENERAL_ERROR,
@@ -74,6 +87,10 @@ PROFILE_VELOCITY_MODE = 3
 TPDO1_PERIOD_TICKS = 40  # statusword + velocity actual every 10 ms of drive time ...
 TPDO1_INHIBIT_S = 0.010  # ... and at most every 10 ms of wall time (CiA 301 inhibit time)
 TX_QUEUE_S = 0.005  # bus time the transmit queue holds before the sender waits
+SEND_TIMEOUT_S = 0.001  # one attempt to hand a frame to the CAN interface
+SEND_RETRY_S = 0.0005  # pause before the next attempt when the transmit queue is full (ENOBUFS)
+BUS_UNUSABLE_S = 1.0  # a bus that takes no frame for this long is unusable: frames are given up
+NOTIFIER_CYCLE_S = 0.1  # the receive thread notices a stop within this time
 MAX_STREAM_BUS_SHARE = 0.60
 STREAM_DECIMATIONS = (1, 2, 4, 8)
 
@@ -89,12 +106,175 @@ SESSION_CLOSED, SESSION_OPEN = 0, 1
 SESSION_NONE, SESSION_CMD_OPEN, SESSION_CMD_COMMIT, SESSION_CMD_ABORT = 0, 1, 2, 3
 
 
+@dataclass
+class SendCounters:
+    """What a transmit path sent, waited and gave up.
+
+    Attributes
+    ----------
+    frames, bits : int
+        Frames sent and their bit times (worst-case stuffing).
+    waits : int
+        Frames that found the transmit queue full and waited for it.
+    wait_s : float
+        Time spent waiting for the transmit queue, s.
+    lost : int
+        Frames given up because the bus was unusable (no frame taken for ``BUS_UNUSABLE_S``).
+    """
+
+    frames: int = 0
+    bits: int = 0
+    waits: int = 0
+    wait_s: float = 0.0
+    lost: int = 0
+
+
+class BaseFrameListener(MessageListener):
+    """canopen's listener for the drive: only classical base data frames are CANopen for it. canopen's
+    own listener drops remote and error frames; 29-bit and FD frames are dropped here, before NMT, SDO,
+    the heartbeat consumer or RPDO1 could take an extended id 0x000 or 0x601 for theirs."""
+
+    def on_message_received(self, msg: can.Message) -> None:
+        if msg.is_extended_id or msg.is_fd:
+            return
+        super().on_message_received(msg)
+
+
+class DriveNetwork(canopen.Network):
+    """The drive's side of the bus: canopen's Network with ``BaseFrameListener`` in and, out, a transmit
+    path (``transmit``) that waits for a full transmit queue instead of dropping the frame.
+
+    Parameters
+    ----------
+    bus : can.BusABC
+        The bus (it belongs to the caller; ``disconnect`` is not used).
+    bitrate : float
+        Bit rate, bit/s: the sender keeps to what the bus carries.
+    """
+
+    NOTIFIER_CYCLE = NOTIFIER_CYCLE_S
+
+    def __init__(self, bus: can.BusABC, bitrate: float = 1e6) -> None:
+        super().__init__(bus)
+        self.listeners = [BaseFrameListener(self)]
+        self.bitrate = float(bitrate)
+        self.counters = SendCounters()
+        """Frames of canopen's services (SDO answers, EMCY, boot-up); the nodes count their own."""
+        self._bus_free_at = 0.0
+        self._unusable = False
+
+    def send_message(self, can_id: int, data: bytes, remote: bool = False) -> None:
+        """canopen's sender (SDO, EMCY, boot-up) through ``transmit``.
+
+        Raises
+        ------
+        can.CanError
+            If the bus is unusable and the frame was given up.
+        """
+        message = can.Message(arbitration_id=can_id, data=data, is_extended_id=False, is_remote_frame=remote)
+        if not self.transmit([message], self.counters):
+            raise can.CanError(f"frame 0x{can_id:03X} not sent: the bus takes no frames")
+        self.check()
+
+    def transmit(self, messages: list[can.Message], counters: SendCounters) -> int:
+        """Send `messages` in order, no faster than the bit rate allows; return how many were sent.
+
+        Like a CAN controller whose transmit queue is full, the sender waits: for the bit time of the
+        frames ahead (beyond ``TX_QUEUE_S`` of them), and, when the interface refuses a frame (SocketCAN
+        ENOBUFS under CPU load), until it takes it. Only a bus that takes no frame for
+        ``BUS_UNUSABLE_S`` makes it give frames up (counted in ``counters.lost``); from then on each
+        call tries its first frame once, and gives up the rest at once if that fails too, until a frame
+        goes out again. In real time the stream never waits (it needs 54 % of 1 Mbit/s); a
+        free-running drive slows down to what the bus carries instead of flooding it.
+        """
+        sent = 0
+        with self.send_lock:
+            for message in messages:
+                bits = frame_bits_worst_case(len(message.data))
+                now = time.monotonic()
+                self._bus_free_at = max(self._bus_free_at, now) + bits / self.bitrate
+                backlog = self._bus_free_at - now
+                if backlog > TX_QUEUE_S:
+                    time.sleep(backlog - TX_QUEUE_S)
+                if not self._send_waiting(message, counters):
+                    counters.lost += len(messages) - sent
+                    return sent
+                sent += 1
+                counters.frames += 1
+                counters.bits += bits
+        return sent
+
+    def _send_waiting(self, message: can.Message, counters: SendCounters) -> bool:
+        """Hand `message` to the interface, waiting while its transmit queue is full; False if given up."""
+        assert self.bus is not None
+        waiting_since: float | None = None
+        while True:
+            try:
+                self.bus.send(message, timeout=SEND_TIMEOUT_S)
+            except can.CanError:
+                now = time.monotonic()
+                if self._unusable:
+                    return False
+                if waiting_since is None:
+                    waiting_since = now
+                    counters.waits += 1
+                elif now - waiting_since >= BUS_UNUSABLE_S:
+                    counters.wait_s += now - waiting_since
+                    self._unusable = True
+                    logger.warning("the bus took no frame for %.1f s: frames are given up", BUS_UNUSABLE_S)
+                    return False
+                time.sleep(SEND_RETRY_S)
+                continue
+            if waiting_since is not None:
+                counters.wait_s += time.monotonic() - waiting_since
+            if self._unusable:
+                logger.warning("the bus takes frames again")
+                self._unusable = False
+            return True
+
+
+class TimerHeartbeatNmtSlave(NmtSlave):
+    """canopen's NMT slave with the heartbeat producer (0x1017) on the drive's own timer: the firmware
+    thread sends each heartbeat with the NMT state of the moment (``heartbeat_due``), like a drive's
+    timer interrupt, instead of a cyclic task of the bus (python-can-remote 0.3's cannot be modified:
+    the first NMT command stopped the heartbeat, the second made the hub drop the drive)."""
+
+    def __init__(self, node_id: int, local_node: canopen.LocalNode) -> None:
+        super().__init__(node_id, local_node)
+        self._period_s = 0.0
+        self._next_at = 0.0
+
+    def start_heartbeat(self, heartbeat_time_ms: int) -> None:
+        self._heartbeat_time_ms = heartbeat_time_ms
+        self._next_at = time.monotonic() + heartbeat_time_ms / 1000.0
+        self._period_s = heartbeat_time_ms / 1000.0
+
+    def stop_heartbeat(self) -> None:
+        self._period_s = 0.0
+
+    def update_heartbeat(self) -> None:
+        """Nothing to update: each heartbeat carries the state at the time it is sent."""
+
+    def heartbeat_due(self, now: float) -> bool:
+        """Whether a heartbeat is due at `now` (monotonic s); if so, the next one is scheduled."""
+        period = self._period_s
+        if period <= 0.0 or now < self._next_at:
+            return False
+        self._next_at += period
+        if self._next_at <= now:  # late by more than a period (the thread was held up): no burst
+            self._next_at = now + period
+        return True
+
+
 class RobustSdoServer(SdoServer):
     """canopen's SDO server, hardened for garbage on the bus: frames of the wrong length are ignored,
-    an abort before any transfer names index 0, and nothing raises into the receive thread."""
+    an abort before any transfer names index 0, and nothing raises into the receive thread. In NMT
+    STOPPED no request is answered (CiA 301: SDO is not available in STOPPED)."""
 
     def on_request(self, can_id: int, data: bytes, timestamp: float) -> None:
         if len(data) != 8:  # CiA 301: SDO frames always carry 8 bytes
+            return
+        if self._node.nmt.state == "STOPPED":
             return
         try:
             super().on_request(can_id, data, timestamp)
@@ -122,6 +302,14 @@ class RobustSdoServer(SdoServer):
         super().abort(abort_code)
 
 
+def _flag(name: str, raw: object) -> bool:
+    """A 0/1 object's value; anything else is refused (value too high)."""
+    value = int(raw)
+    if value not in (0, 1):
+        raise ParameterRangeError(name, f"{name} must be 0 or 1 (got {value})", value > 1)
+    return bool(value)
+
+
 def _abort_for(error: Exception) -> int:
     if isinstance(error, ReadOnlyParameterError):
         return ABORT_WRITE_READONLY
@@ -140,21 +328,18 @@ class DriveNode:
     firmware : Firmware
     node_id : int
         1..127.
-    network : canopen.Network
-        Connected network shared by all axes of the process.
+    network : DriveNetwork
+        Connected network shared by all axes of the process; its bit rate limits the stream's bus load.
     param_file : Path | None
         Where 0x1010 stores the tunable parameters; loaded at boot when it exists.
-    bitrate : float
-        The bus bit rate, bit/s, for the bus-load limit of the stream and the status figures.
     """
 
     def __init__(
         self,
         firmware: Firmware,
         node_id: int,
-        network: canopen.Network,
+        network: DriveNetwork,
         param_file: Path | None = None,
-        bitrate: float = 1e6,
     ) -> None:
         if not 1 <= node_id <= 127:
             raise ValueError(f"node id {node_id} is out of range [1, 127]")
@@ -162,10 +347,14 @@ class DriveNode:
         self.node_id = node_id
         self.network = network
         self.param_file = Path(param_file) if param_file is not None else None
-        self.bitrate = float(bitrate)
+        self.bitrate = network.bitrate
         self.od = build_object_dictionary(firmware.plant, node_id)
         self.local = canopen.LocalNode(node_id, self.od)
         self.local.sdo = RobustSdoServer(0x600 + node_id, 0x580 + node_id, self.local)
+        # the heartbeat producer on the drive's timer; 0x1017 writes reach the new NMT slave
+        self.local._write_callbacks.remove(self.local.nmt.on_write)
+        self.local.nmt = TimerHeartbeatNmtSlave(node_id, self.local)
+        self.local.add_write_callback(self.local.nmt.on_write)
         self.local.add_read_callback(self._on_read)
         self.local.add_write_callback(self._on_write)
         self._lock = threading.RLock()
@@ -187,6 +376,7 @@ class DriveNode:
         self._host_last_seen: float | None = None
         # commissioning session
         self._session_snapshot: dict | None = None
+        self._session_owner = 0
         # excitation
         self._excitation_start_tick = 0
         # stream
@@ -195,13 +385,11 @@ class DriveNode:
         self._stream_current = False
         self._stream_start_tick = 0
         self._cursor = firmware.recorder.written
-        self.frames_sent = 0
-        self.send_buffer_full = 0
+        self.counters = SendCounters()
+        """The frames of the firmware thread: stream, TPDO1, heartbeat."""
         self.recorder_overflow = 0
-        self._bits_sent = 0
         self._next_tpdo1_tick = 0
         self._tpdo1_inhibit_until = 0.0
-        self._bus_free_at = 0.0
         firmware.add_listener(self._on_firmware_event)
         network.add_node(self.local)
         # NMT goes through _on_nmt, which checks the frame before canopen's NMT slave sees it
@@ -222,12 +410,10 @@ class DriveNode:
             self.firmware.disable()
             self.cia.state = cia402.SWITCH_ON_DISABLED
         self.local.nmt.stop_heartbeat()
-        with contextlib.suppress(can.CanError):
-            self.network.send_message(0x700 + self.node_id, [self.local.nmt._state])  # last heartbeat
+        self.network.transmit([self._heartbeat()], self.counters)  # the last heartbeat
         self.network.unsubscribe(0x200 + self.node_id, self._on_rpdo1)
         self.network.unsubscribe(0, self._on_nmt)
-        if self._consumer_id:
-            self.network.unsubscribe(0x700 + self._consumer_id, self._on_host_heartbeat)
+        self._unsubscribe_consumer()
         self.network.subscribe(0, self.local.nmt.on_command)  # as remove_network() expects to find it
         self.local.remove_network()
         self.network.nodes.pop(self.node_id, None)
@@ -263,20 +449,25 @@ class DriveNode:
         r[(0x2100, 1)] = lambda: SESSION_NONE
         w[(0x2100, 1)] = self._write_session
         r[(0x2100, 2)] = lambda: SESSION_OPEN if self._session_snapshot is not None else SESSION_CLOSED
+        r[(0x2100, 3)] = lambda: self._session_owner
         r[(0x2110, 1)] = lambda: int(fw.exciting)
         w[(0x2110, 1)] = self._write_excitation
         r[(0x2110, 2)] = lambda: int(fw.exciting)
         r[(0x2110, 3)] = lambda: EXCITATION_END_CODES[fw.status().excitation_end]
         r[(0x2110, 4)] = lambda: self._excitation_start_tick & 0xFFFFFFFF
         r[(0x2120, 1)] = lambda: int(self._stream_enabled)
-        w[(0x2120, 1)] = lambda raw: self._configure_stream(enabled=bool(raw))
+        w[(0x2120, 1)] = lambda raw: self._configure_stream(enabled=_flag("stream.enable", raw))
         r[(0x2120, 2)] = lambda: self._stream_decimation
         w[(0x2120, 2)] = lambda raw: self._configure_stream(decimation=int(raw))
         r[(0x2120, 3)] = lambda: int(self._stream_current)
-        w[(0x2120, 3)] = lambda raw: self._configure_stream(include_current=bool(raw))
-        r[(0x2120, 4)] = lambda: self.frames_sent & 0xFFFFFFFF
-        r[(0x2120, 5)] = lambda: self.send_buffer_full & 0xFFFFFFFF
+        w[(0x2120, 3)] = lambda raw: self._configure_stream(
+            include_current=_flag("stream.include_current", raw)
+        )
+        r[(0x2120, 4)] = lambda: self.counters.frames & 0xFFFFFFFF
+        r[(0x2120, 5)] = lambda: self.counters.lost & 0xFFFFFFFF
         r[(0x2120, 6)] = lambda: self._stream_start_tick & 0xFFFFFFFF
+        r[(0x2120, 7)] = lambda: self.counters.waits & 0xFFFFFFFF
+        r[(0x2120, 8)] = lambda: round(self.counters.wait_s * 1000.0) & 0xFFFFFFFF
         r[(0x2130, 1)] = lambda: {"disabled": 0, "enabled": 1, "fault": 2}[fw.status().state]
         r[(0x2130, 2)] = lambda: fw.status().fault_bits
         r[(0x2130, 3)] = lambda: fw.status().tick & 0xFFFFFFFF
@@ -330,7 +521,8 @@ class DriveNode:
             self.cia.fault_reset_requested = False
             self.firmware.clear_faults()
             self._error_code = 0
-            self.local.emcy.reset(0)
+            with contextlib.suppress(can.CanError):
+                self.local.emcy.reset(0)
         if self.cia.powered and not was_powered:
             try:
                 self.firmware.enable()
@@ -380,23 +572,30 @@ class DriveNode:
                 if status.fault_bits & bit:
                     self._error_code = code
                     payload = struct.pack("<BI", status.fault_bits & 0xFF, status.tick & 0xFFFFFFFF)
-                    try:
+                    with contextlib.suppress(can.CanError):  # an unusable bus: counted in network.counters
                         self.local.emcy.send(code, register, payload)
-                    except can.CanError:
-                        self.send_buffer_full += 1
 
     # ------------------------------------------------------------------ store / restore
     def _write_store(self, raw: object) -> None:
         if int(raw) != SIGNATURE_SAVE:
             raise SdoAbortedError(ABORT_STORE_APPLICATION)
-        self.save_parameters()
+        self._store()
 
     def _write_restore(self, raw: object) -> None:
         if int(raw) != SIGNATURE_LOAD:
             raise SdoAbortedError(ABORT_STORE_APPLICATION)
         defaults = {spec.name: spec.default for spec in self.firmware.params.specs if spec.writable}
         self.firmware.set_parameters(defaults)
-        self.save_parameters()
+        self._store()
+
+    def _store(self) -> None:
+        """``save_parameters`` for 0x1010 / 0x1011: a file that cannot be written (a full disk) is refused
+        with abort 0x08000020 and its reason in the last error (0x2130 sub 4)."""
+        try:
+            self.save_parameters()
+        except OSError as error:
+            self._last_error = f"cannot store the parameters in {self.param_file}: {error.strerror or error}"
+            raise SdoAbortedError(ABORT_STORE_APPLICATION) from None
 
     def save_parameters(self) -> None:
         """Write the tunable parameters to the parameter file, atomically (temp file + rename)."""
@@ -434,19 +633,37 @@ class DriveNode:
     def _write_consumer(self, raw: object) -> None:
         value = int(raw)
         producer, time_ms = (value >> 16) & 0xFF, value & 0xFFFF
+        if self._session_snapshot is not None:
+            raise DeviceStateError(
+                "consumer_heartbeat",
+                f"0x1016 cannot change while the commissioning session of host 0x{self._session_owner:02X} "
+                "is open (commit or abort it first)",
+            )
         if producer == self.node_id or producer > 127:
-            raise ParameterRangeError("consumer_heartbeat", f"producer node id {producer} is not valid", None)
-        if self._consumer_id:
-            self.network.unsubscribe(0x700 + self._consumer_id, self._on_host_heartbeat)
+            raise ParameterRangeError(
+                "consumer_heartbeat",
+                f"producer node id {producer} is not valid (1..127, not the drive's own {self.node_id})",
+                None,
+            )
+        self._unsubscribe_consumer()
         if producer != self._consumer_id:
             self._host_last_seen = None  # monitoring starts with the first heartbeat received
         self._consumer_id = producer
         self._consumer_time_s = time_ms / 1000.0
-        if producer and time_ms:
+        if self._watchdog_armed:
             self.network.subscribe(0x700 + producer, self._on_host_heartbeat)
 
+    @property
+    def _watchdog_armed(self) -> bool:
+        return self._consumer_id != 0 and self._consumer_time_s > 0
+
+    def _unsubscribe_consumer(self) -> None:
+        if self._watchdog_armed:
+            self.network.unsubscribe(0x700 + self._consumer_id, self._on_host_heartbeat)
+
     def _on_host_heartbeat(self, can_id: int, data: bytes, timestamp: float) -> None:
-        self._host_last_seen = time.monotonic()
+        if len(data) == 1:  # a heartbeat carries exactly the NMT state byte
+            self._host_last_seen = time.monotonic()
 
     def _check_host_heartbeat(self, now: float) -> None:
         last = self._host_last_seen
@@ -454,6 +671,9 @@ class DriveNode:
             return
         self._host_last_seen = None  # one reaction per loss; monitoring resumes with the next heartbeat
         with self._lock:
+            if self._stream_enabled:
+                logger.warning("node %d: host heartbeat lost, stream off", self.node_id)
+                self._stream_enabled = False
             status = self.firmware.status()
             in_session = self._session_snapshot is not None
             if not (status.state == "enabled" or status.exciting or in_session):
@@ -468,13 +688,28 @@ class DriveNode:
     def _write_session(self, raw: object) -> None:
         command = int(raw)
         if command == SESSION_CMD_OPEN:
+            if self._session_snapshot is not None:
+                raise DeviceStateError(
+                    "session",
+                    f"a commissioning session of host 0x{self._session_owner:02X} is already open "
+                    "(commit or abort it first)",
+                )
+            if not self._watchdog_armed:
+                raise DeviceStateError(
+                    "session",
+                    "a commissioning session needs the host heartbeat watchdog: arm 0x1016 sub 1 "
+                    "(producer node id << 16 | time in ms, both non-zero) first",
+                )
+            if self._host_last_seen is None:  # watched from now on, even before the first heartbeat
+                self._host_last_seen = time.monotonic()
             self._session_snapshot = self.firmware.params.as_dict(writable_only=True)
+            self._session_owner = self._consumer_id
         elif command in (SESSION_CMD_COMMIT, SESSION_CMD_ABORT):
             if self._session_snapshot is None:
                 raise DeviceStateError("session", "no commissioning session is open")
             if command == SESSION_CMD_ABORT:
                 self._restore_session()
-            self._session_snapshot = None
+            self._close_session()
         elif command != SESSION_NONE:
             raise ParameterRangeError("session", f"session command {command} is not 0..3", None)
 
@@ -482,11 +717,15 @@ class DriveNode:
         assert self._session_snapshot is not None
         self.firmware.stop_excitation()  # the excitation settings cannot change while it runs
         self.firmware.set_parameters(self._session_snapshot)
+        self._close_session()
+
+    def _close_session(self) -> None:
         self._session_snapshot = None
+        self._session_owner = 0
 
     # ------------------------------------------------------------------ excitation and stream
     def _write_excitation(self, raw: object) -> None:
-        if int(raw):
+        if _flag("excitation_control.command", raw):
             self.firmware.start_excitation()
             self._excitation_start_tick = self.firmware.status().tick
         else:
@@ -509,8 +748,8 @@ class DriveNode:
                 f"(at most {MAX_STREAM_BUS_SHARE * 100:.0f} %): raise the decimation",
                 None,
             )
-        if enabled and not self._stream_enabled:
-            with self._lock, self.firmware.lock:  # stream from the next tick on, and say which tick that is
+        if enabled:  # (re)start: stream from the next tick on, and say which tick that is
+            with self._lock, self.firmware.lock:
                 self._cursor = self.firmware.recorder.written
                 self._stream_start_tick = self.firmware.status().tick
         self._stream_decimation = new_decimation
@@ -538,10 +777,10 @@ class DriveNode:
                 self.firmware.disable()
                 self.cia.state = cia402.SWITCH_ON_DISABLED
                 self.firmware.stop_excitation()
+                self._reset_communication()
                 defaults = {spec.name: spec.default for spec in self.firmware.params.specs if spec.writable}
                 self.firmware.set_parameters(defaults)
                 self.local.data_store.clear()  # 0x1017 and other stored communication values
-                self._session_snapshot = None
             try:
                 self._load_param_file()
             except ValueError as error:
@@ -549,6 +788,8 @@ class DriveNode:
             self.local.nmt.send_command(0x82)
             self.local.nmt.send_command(0x80)
         elif data[0] == 0x82:
+            with self._lock:
+                self._reset_communication()
             self.local.nmt.send_command(0x82)
             self.local.nmt.send_command(0x80)
         elif data[0] == 0x02 and self.cia.powered:  # NMT stop: no more control over the bus
@@ -556,36 +797,31 @@ class DriveNode:
                 self.firmware.disable()
                 self.cia.state = cia402.SWITCH_ON_DISABLED
 
-    def _send(self, messages: list[can.Message]) -> None:
-        """Send, no faster than the bus's bit rate allows: like a CAN controller whose transmit queue
-        is full, the sender waits. In real time the stream never waits (it needs 54 % of 1 Mbit/s);
-        a free-running drive slows down to what the bus carries instead of flooding it."""
-        bus = self.network.bus
-        with self.network.send_lock:
-            for message in messages:
-                bits = frame_bits_worst_case(len(message.data))
-                now = time.monotonic()
-                self._bus_free_at = max(self._bus_free_at, now) + bits / self.bitrate
-                backlog = self._bus_free_at - now
-                if backlog > TX_QUEUE_S:
-                    time.sleep(backlog - TX_QUEUE_S)
-                try:
-                    bus.send(message, timeout=0.001)
-                except can.CanError:  # e.g. SocketCAN ENOBUFS: count it, keep the firmware running
-                    self.send_buffer_full += 1
-                    continue
-                self.frames_sent += 1
-                self._bits_sent += bits
+    def _reset_communication(self) -> None:
+        """Power-on values of the communication objects: the watchdog disarmed (0x1016 = 0), so an open
+        session, which the watchdog no longer guards, is aborted (its snapshot restored)."""
+        if self._session_snapshot is not None:
+            self._restore_session()
+        self._unsubscribe_consumer()
+        self._consumer_id, self._consumer_time_s, self._host_last_seen = 0, 0.0, None
+
+    def _heartbeat(self) -> can.Message:
+        return can.Message(
+            arbitration_id=0x700 + self.node_id, data=[self.local.nmt._state], is_extended_id=False
+        )
 
     def service(self) -> None:
-        """Between chunks: host watchdog, the stream and TPDO1 (OPERATIONAL only)."""
-        self._check_host_heartbeat(time.monotonic())
+        """Between chunks: host watchdog, heartbeat, the stream and TPDO1 (OPERATIONAL only)."""
+        now = time.monotonic()
+        self._check_host_heartbeat(now)
         # under the node's lock: the host's SDO write that disables the stream is answered only after
         # the frames already collected went out, so no stream frame follows that answer
         with self._lock:
             messages = self._collect_messages()
+            if self.local.nmt.heartbeat_due(now):
+                messages.append(self._heartbeat())
             if messages:
-                self._send(messages)
+                self.network.transmit(messages, self.counters)
 
     def _collect_messages(self) -> list[can.Message]:
         signals, self._cursor, lost = self.firmware.recorder.read_since(self._cursor)
@@ -626,5 +862,13 @@ class DriveNode:
         return messages
 
     @property
+    def frames_sent(self) -> int:
+        return self.counters.frames
+
+    @property
+    def frames_lost(self) -> int:
+        return self.counters.lost
+
+    @property
     def bits_sent(self) -> int:
-        return self._bits_sent
+        return self.counters.bits

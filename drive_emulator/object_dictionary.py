@@ -44,12 +44,15 @@ Appending a row to a group appends a subindex; inserting one in the middle moves
 
 Manufacturer session and stream objects (defined by the CAN node)::
 
-    0x2100 session             1 command UNSIGNED8 wo (0 none, 1 open, 2 commit, 3 abort), 2 state ro
+    0x2100 session             1 command UNSIGNED8 wo (0 none, 1 open, 2 commit, 3 abort), 2 state ro,
+                               3 owner UNSIGNED8 ro (the 0x1016 producer that opened it; 0 = closed)
     0x2110 excitation_control  1 command UNSIGNED8 wo (0 stop, 1 start), 2 running ro, 3 end reason ro,
                                4 start tick UNSIGNED32 ro (the tick of the excitation's first sample)
-    0x2120 stream              1 enable rw, 2 decimation rw (1, 2, 4, 8), 3 include current rw,
-                               4 frames sent UNSIGNED32 ro, 5 send buffer full count UNSIGNED32 ro,
-                               6 start tick UNSIGNED32 ro (the tick of the first sample since enabled)
+    0x2120 stream              1 enable rw (0, 1), 2 decimation rw (1, 2, 4, 8), 3 include current rw,
+                               4 frames sent UNSIGNED32 ro, 5 frames lost UNSIGNED32 ro (given up: the
+                               bus took no frame for about 1 s), 6 start tick UNSIGNED32 ro (the tick of
+                               the first sample since last enabled), 7 send waits UNSIGNED32 ro (frames
+                               that waited for a full transmit queue), 8 send wait time UNSIGNED32 ro, ms
     0x2130 drive_status        1 state UNSIGNED8 ro, 2 faults UNSIGNED32 ro, 3 tick UNSIGNED32 ro,
                                4 last error VISIBLE_STRING ro (why the last refused write was refused)
 """
@@ -163,6 +166,7 @@ MAX_PROFILE_VELOCITY = ObjectAddress(0x607F, 0)
 TARGET_VELOCITY = ObjectAddress(0x60FF, 0)
 SESSION_COMMAND = ObjectAddress(0x2100, 1)
 SESSION_STATE = ObjectAddress(0x2100, 2)
+SESSION_OWNER = ObjectAddress(0x2100, 3)
 EXCITATION_COMMAND = ObjectAddress(0x2110, 1)
 EXCITATION_RUNNING = ObjectAddress(0x2110, 2)
 EXCITATION_END_REASON = ObjectAddress(0x2110, 3)
@@ -171,8 +175,10 @@ STREAM_ENABLE = ObjectAddress(0x2120, 1)
 STREAM_DECIMATION = ObjectAddress(0x2120, 2)
 STREAM_INCLUDE_CURRENT = ObjectAddress(0x2120, 3)
 STREAM_FRAMES_SENT = ObjectAddress(0x2120, 4)
-STREAM_BUFFER_FULL_COUNT = ObjectAddress(0x2120, 5)
+STREAM_FRAMES_LOST = ObjectAddress(0x2120, 5)
 STREAM_START_TICK = ObjectAddress(0x2120, 6)
+STREAM_SEND_WAITS = ObjectAddress(0x2120, 7)
+STREAM_SEND_WAIT_MS = ObjectAddress(0x2120, 8)
 DRIVE_STATUS_STATE = ObjectAddress(0x2130, 1)
 DRIVE_STATUS_FAULTS = ObjectAddress(0x2130, 2)
 DRIVE_STATUS_TICK = ObjectAddress(0x2130, 3)
@@ -277,7 +283,14 @@ def _standard_objects(table: Iterable[ParameterSpec]) -> dict[int, _Entry | _Com
                     maximum=3,
                     values={0: "none", 1: "open", 2: "commit", 3: "abort"},
                 ),
-                _Entry("state", dt.UNSIGNED8, "ro", 0, "commissioning session state"),
+                _Entry("state", dt.UNSIGNED8, "ro", 0, "commissioning session state: 0=closed, 1=open"),
+                _Entry(
+                    "owner",
+                    dt.UNSIGNED8,
+                    "ro",
+                    0,
+                    "node id of the host that opened the session (the 0x1016 producer), 0 = closed",
+                ),
             ),
         ),
         0x2110: _Compound(
@@ -318,15 +331,17 @@ def _standard_objects(table: Iterable[ParameterSpec]) -> dict[int, _Entry | _Com
                     maximum=max(STREAM_DECIMATIONS),
                 ),
                 _u8_flag("include_current", "rw", "1 = the stream carries the current too"),
-                _Entry("frames_sent", u32, "ro", 0, "stream frames sent"),
-                _Entry("send_buffer_full_count", u32, "ro", 0, "stream frames dropped: send buffer full"),
+                _Entry("frames_sent", u32, "ro", 0, "stream, TPDO1 and heartbeat frames sent"),
+                _Entry("frames_lost", u32, "ro", 0, "frames given up: the bus took no frame for about 1 s"),
                 _Entry(
                     "start_tick",
                     u32,
                     "ro",
                     0,
-                    "velocity tick of the first sample since the stream was enabled",
+                    "velocity tick of the first sample since the stream was last enabled",
                 ),
+                _Entry("send_waits", u32, "ro", 0, "frames that waited for a full transmit queue"),
+                _Entry("send_wait_ms", u32, "ro", 0, "time spent waiting for the transmit queue", "ms"),
             ),
         ),
         0x2130: _Compound(

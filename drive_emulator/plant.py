@@ -20,6 +20,8 @@ import numpy as np
 
 __all__ = [
     "DriveHardware",
+    "FIELD_RANGES",
+    "FieldRange",
     "Load",
     "MAX_BACKLASH_COUPLINGS",
     "MAX_LOADS",
@@ -47,7 +49,8 @@ class PlantFileError(ValueError):
     """A plant file or plant mapping is malformed.
 
     The message always names the source (file path or ``"<dict>"``) and, where there is one, the
-    dotted key at fault, e.g. ``"plants/x.toml: key 'load[0].c': must be > 0 (got -3.0)"``.
+    dotted key at fault and the allowed values, e.g.
+    ``"plants/x.toml: key 'load[0].c': must be in [0.001, 1e+09] Nm/rad (got -3.0)"``.
     """
 
 
@@ -205,31 +208,74 @@ class Plant:
 # Validation
 # ----------------------------------------------------------------------------------------------
 
-# Each field: (name, required, rule) with rule "pos" (> 0), "nonneg" (>= 0) or a custom tag.
-_MOTOR_FIELDS: tuple[tuple[str, bool, str], ...] = (
-    ("J", True, "pos"),
-    ("kt", True, "pos"),
-    ("R", True, "pos"),
-    ("L", True, "pos"),
-    ("i_max", True, "pos"),
-    ("b", False, "nonneg"),
-    ("coulomb", False, "nonneg"),
+
+@dataclass(frozen=True)
+class FieldRange:
+    """The allowed values of one plant-file key: ``low <= x <= high`` in `unit` (``low < x`` when
+    `low_open`), an integer if `integer`; `why` explains the bound in the error message.
+
+    The ranges comfortably hold every real servo axis, from a 1e-7 kg m^2 micro-motor rotor to a
+    1e3 kg m^2 turntable, and keep every value the drive shows in a REAL32 object (the motor data and
+    the current-loop design) within REAL32, neither overflowing nor underflowing to 0. Outside them a
+    plant is refused at load time, naming the file and key, instead of faulting the emulated drive.
+    """
+
+    low: float
+    high: float
+    unit: str
+    low_open: bool = False
+    integer: bool = False
+    why: str = ""
+
+    def text(self) -> str:
+        opening = "(" if self.low_open else "["
+        return f"{opening}{self.low:g}, {self.high:g}] {self.unit}"
+
+    def __contains__(self, x: float) -> bool:
+        return (self.low < x if self.low_open else self.low <= x) and x <= self.high
+
+
+INERTIA_RANGE = FieldRange(1e-7, 1e3, "kg m^2")
+FRICTION_VISCOUS_RANGE = FieldRange(0.0, 1e4, "Nm s/rad")
+FRICTION_COULOMB_RANGE = FieldRange(0.0, 1e5, "Nm")
+MAX_ENCODER_COUNTS = 2**31 - 1  # 0x2041 sub 1 is an INTEGER32
+# Each field: (name, required, range); encoder_counts is an integer count in [4, MAX_ENCODER_COUNTS].
+_MOTOR_FIELDS: tuple[tuple[str, bool, FieldRange], ...] = (
+    ("J", True, INERTIA_RANGE),
+    ("kt", True, FieldRange(1e-3, 1e3, "Nm/A")),
+    ("R", True, FieldRange(1e-4, 1e3, "ohm")),
+    ("L", True, FieldRange(1e-7, 10.0, "H")),
+    ("i_max", True, FieldRange(1e-3, 1e4, "A")),
+    ("b", False, FRICTION_VISCOUS_RANGE),
+    ("coulomb", False, FRICTION_COULOMB_RANGE),
 )
-_DRIVE_FIELDS: tuple[tuple[str, bool, str], ...] = (
-    ("current_loop_hz", True, "current_loop_hz"),
-    ("encoder_counts", True, "encoder_counts"),
-    ("dc_bus_v", True, "pos"),
-    ("velocity_noise", False, "nonneg"),
+_DRIVE_FIELDS: tuple[tuple[str, bool, FieldRange], ...] = (
+    (
+        "current_loop_hz",
+        True,
+        FieldRange(
+            0.0, MAX_CURRENT_LOOP_HZ, "Hz", low_open=True, why="well below the 16 kHz current sampling"
+        ),
+    ),
+    ("encoder_counts", True, FieldRange(4, MAX_ENCODER_COUNTS, "counts/rev", integer=True)),
+    ("dc_bus_v", True, FieldRange(1.0, 2000.0, "V")),
+    ("velocity_noise", False, FieldRange(0.0, 10.0, "rad/s")),
 )
-_LOAD_FIELDS: tuple[tuple[str, bool, str], ...] = (
-    ("J", True, "pos"),
-    ("c", True, "pos"),
-    ("d", True, "nonneg"),
-    ("b", False, "nonneg"),
-    ("coulomb", False, "nonneg"),
-    ("backlash", False, "nonneg"),
+_LOAD_FIELDS: tuple[tuple[str, bool, FieldRange], ...] = (
+    ("J", True, INERTIA_RANGE),
+    ("c", True, FieldRange(1e-3, 1e9, "Nm/rad")),
+    ("d", True, FieldRange(0.0, 1e6, "Nm s/rad")),
+    ("b", False, FRICTION_VISCOUS_RANGE),
+    ("coulomb", False, FRICTION_COULOMB_RANGE),
+    ("backlash", False, FieldRange(0.0, 1.0, "rad")),
 )
 _TOP_KEYS = ("name", "motor", "drive", "load")
+FIELD_RANGES: dict[str, FieldRange] = {
+    f"{table}.{name}": allowed
+    for table, fields in (("motor", _MOTOR_FIELDS), ("drive", _DRIVE_FIELDS), ("load", _LOAD_FIELDS))
+    for name, _, allowed in fields
+}
+"""The allowed values of every plant-file key (``load.c`` holds for each load)."""
 
 
 def _describe(value: Any) -> str:
@@ -251,38 +297,22 @@ def _number(source: str, key: str, value: Any) -> float:
     return float(value)
 
 
-def _check_field(source: str, key: str, value: Any, rule: str) -> float | int:
-    if rule == "encoder_counts":
-        # Counts per revolution are a count: a float (even 4096.0) signals a unit mix-up.
+def _check_field(source: str, key: str, value: Any, allowed: FieldRange) -> float | int:
+    if allowed.integer:
+        # A count: a float (even 4096.0) signals a unit mix-up.
         if isinstance(value, bool) or not isinstance(value, int):
             raise _fail(source, key, f"must be an integer (got {_describe(value)})")
-        if value < 4:
-            raise _fail(source, key, f"must be >= 4 (got {value!r})")
-        return int(value)
-    x = _number(source, key, value)
-    if rule == "pos":
-        if not x > 0.0:
-            raise _fail(source, key, f"must be > 0 (got {value!r})")
-    elif rule == "nonneg":
-        if not x >= 0.0:
-            raise _fail(source, key, f"must be >= 0 (got {value!r})")
-    elif rule == "current_loop_hz":
-        if not x > 0.0:
-            raise _fail(source, key, f"must be > 0 (got {value!r})")
-        if x > MAX_CURRENT_LOOP_HZ:
-            raise _fail(
-                source,
-                key,
-                f"must be <= {MAX_CURRENT_LOOP_HZ:g} Hz, well below the 16 kHz current sampling "
-                f"(got {value!r})",
-            )
-    else:  # pragma: no cover - programming error in the field tables
-        raise AssertionError(f"unknown rule {rule!r}")
+        x: float | int = value
+    else:
+        x = _number(source, key, value)
+    if x not in allowed:
+        why = f", {allowed.why}" if allowed.why else ""
+        raise _fail(source, key, f"must be in {allowed.text()}{why} (got {value!r})")
     return x
 
 
 def _check_table(
-    source: str, key: str, table: Any, fields: tuple[tuple[str, bool, str], ...]
+    source: str, key: str, table: Any, fields: tuple[tuple[str, bool, FieldRange], ...]
 ) -> dict[str, float | int]:
     """Validate one table against its field list; return the checked values by name."""
     if not isinstance(table, Mapping):
@@ -292,12 +322,12 @@ def _check_table(
         if k not in allowed:
             raise _fail(source, f"{key}.{k}", f"unknown key (allowed: {', '.join(allowed)})")
     out: dict[str, float | int] = {}
-    for name, required, rule in fields:
+    for name, required, allowed in fields:
         if name not in table:
             if required:
                 raise _fail(source, f"{key}.{name}", "required key missing")
             continue
-        out[name] = _check_field(source, f"{key}.{name}", table[name], rule)
+        out[name] = _check_field(source, f"{key}.{name}", table[name], allowed)
     return out
 
 
@@ -320,9 +350,10 @@ def plant_from_dict(data: Mapping[str, Any], source: str = "<dict>") -> Plant:
     Raises
     ------
     PlantFileError
-        On unknown or missing keys, wrong types, non-finite or out-of-range values, more than 7
-        loads or more than 3 couplings with backlash.  The message names `source` and the dotted
-        key, e.g. ``"<dict>: key 'load[1].c': must be > 0 (got 0.0)"``.
+        On unknown or missing keys, wrong types, non-finite values or values outside their
+        ``FieldRange``, more than 7 loads or more than 3 couplings with backlash.  The message names
+        `source`, the dotted key and the allowed range, e.g.
+        ``"<dict>: key 'load[1].c': must be in [0.001, 1e+09] Nm/rad (got 0.0)"``.
     """
     if not isinstance(data, Mapping):
         raise PlantFileError(f"{source}: plant must be a table (got {_describe(data)})")

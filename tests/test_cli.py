@@ -1,13 +1,19 @@
-"""The drive-emulator command line: simulate writes the recorded signals; bad input gives clear errors."""
+"""The command lines: drive-emulator's simulate writes the recorded signals, bad input gives clear errors;
+servo-tune refuses bad options before sending, refuses a faulted drive and clears its faults on request."""
 
 from __future__ import annotations
 
 import json
 import subprocess
 import sys
+import time
+import uuid
+from contextlib import contextmanager
 from pathlib import Path
 
+import can
 import numpy as np
+import pytest
 
 from drive_emulator.cli import main
 from drive_emulator.excitation import ExcitationSpec, excitation_sequence
@@ -159,3 +165,150 @@ def test_run_stops_cleanly_on_ctrl_c(tmp_path):
     assert "node(s) 1, 2 on virtual:cli-test" in err
     assert "#1 switch on disabled" in err and "#2 switch on disabled" in err and "bus" in err
     assert "stopping (drives disabled)" in err
+
+
+# ---------------------------------------------------------------------------------------------- servo-tune
+def _servo_tune(argv: list[str]) -> int:
+    from tuner_host.cli import main as servo_tune
+
+    return servo_tune(argv)
+
+
+@pytest.mark.parametrize(
+    ("argv", "message"),
+    [
+        (["tune", "--node-id", "0"], "--node-id: node id must be 1..127 (got 0)"),
+        (["tune", "--node-id", "128"], "--node-id: node id must be 1..127 (got 128)"),
+        (["tune", "--node-id", "-1"], "--node-id: node id must be 1..127 (got -1)"),
+        (["tune", "--node-id", "one"], "--node-id: expected an integer 1..127 (got 'one')"),
+        (["tune", "--peaking-db", "nan"], "--peaking-db: must be a number in (0, 10] dB (got 'nan')"),
+        (["tune", "--peaking-db", "inf"], "--peaking-db: must be a number in (0, 10] dB (got 'inf')"),
+        (["tune", "--peaking-db", "0"], "--peaking-db: must be a number in (0, 10] dB (got '0')"),
+        (["tune", "--peaking-db", "-1"], "--peaking-db: must be a number in (0, 10] dB (got '-1')"),
+        (["tune", "--peaking-db", "1e9"], "--peaking-db: must be a number in (0, 10] dB (got '1e9')"),
+        (["tune", "--velocity-offset", "nan"], "--velocity-offset: must be a number in [-2000, 2000] rad/s"),
+        (["tune", "--bitrate", "0"], "--bitrate: must be a number in [10000, 1e+06] bit/s (got '0')"),
+        (["tune", "--host-id", "1"], "--host-id must differ from the drive's node id (1)"),
+        (["tune", "--node-id", "127", "--host-id", "127"], "--host-id must differ from the drive's node id"),
+        (["tune", "--host-id", "0x80"], "--host-id: node id must be 1..127 (got 128)"),
+        (["tune", "--watchdog-ms", "50"], "--watchdog-ms: must be a number in [100, 60000] ms (got '50')"),
+        (["demo", "--watchdog-ms", "nan"], "--watchdog-ms: must be a number in [100, 60000] ms (got 'nan')"),
+        (["measure", "--peaking-db", "nan"], "--peaking-db: must be a number in (0, 10] dB"),
+        (["reset", "--node-id", "0"], "--node-id: node id must be 1..127 (got 0)"),
+        (["params", "get", "--node-id", "128"], "--node-id: node id must be 1..127 (got 128)"),
+        (["replay", "x.log", "--speed", "0"], "--speed: must be a number in (0, 1000] (got '0')"),
+        (["replay", "x.log", "--peaking-db", "nan"], "--peaking-db: must be a number in (0, 10] dB"),
+        (["listen", "--duration", "-5"], "--duration: must be a number in (0, 1e+06] s (got '-5')"),
+    ],
+)
+def test_servo_tune_refuses_bad_options_before_sending(argv, message, capsys):
+    """Node ids outside 1..127, non-finite or absurd numbers, a host id equal to the node id: argparse
+    refuses them with the allowed range, before a bus is opened (nothing reaches the bus)."""
+    channel = f"options-{uuid.uuid4().hex}"
+    listener = can.Bus(interface="virtual", channel=channel)
+    try:
+        bus = [] if argv[0] in ("replay", "listen") else ["--interface", "virtual", "--channel", channel]
+        with pytest.raises(SystemExit) as exit_:
+            _servo_tune([*argv, *bus])
+        assert exit_.value.code == 2
+        assert message in capsys.readouterr().err
+        assert listener.recv(0.2) is None
+    finally:
+        listener.shutdown()
+
+
+@contextmanager
+def drive_on_bus(tmp_path: Path):
+    """A free-running emulated drive (node 1, rigid motor) on a fresh virtual channel; yields the channel
+    and the drive."""
+    from drive_emulator.emulator import DriveEmulator
+
+    channel = f"faults-{uuid.uuid4().hex}"
+    bus = can.Bus(interface="virtual", channel=channel, receive_own_messages=False)
+    drive = DriveEmulator.from_plant_file(ROOT / "plants" / "rigid-motor.toml", 1, tmp_path / "p.json")
+    drive.start(bus, pacing="free")
+    try:
+        yield channel, drive
+    finally:
+        drive.stop()
+        bus.shutdown()
+
+
+def latch_host_heartbeat_lost(channel: str, drive) -> None:
+    """A host arms node 1's watchdog on its heartbeat, opens a session and goes silent: the drive
+    latches host_heartbeat_lost."""
+    import canopen
+
+    from tuner_host.client import DriveClient
+
+    network = canopen.Network()
+    network.connect(interface="virtual", channel=channel)
+    client = DriveClient(network, 1, host_node_id=0x50)
+    try:
+        client.wait_for_node()
+        client.arm_watchdog(200)
+        client.start_heartbeat(0.02)
+        client.set_operational()
+        client.open_session()
+        client.stop_heartbeat()
+        deadline = time.monotonic() + 10
+        while drive.firmware.status().state != "fault" and time.monotonic() < deadline:
+            time.sleep(0.02)
+    finally:
+        client.close()
+        network.disconnect()
+    assert drive.firmware.status().faults == ("host_heartbeat_lost",)
+
+
+def test_a_faulted_drive_is_refused_and_reset_or_clear_faults_clears_it(tmp_path, capsys):
+    """host_heartbeat_lost latched: `tune` fails at once naming it and both ways to clear it, and
+    changes nothing; `reset` shows and clears it (rc 0, drive disabled); latched again, `tune
+    --clear-faults` clears it and tunes."""
+    with drive_on_bus(tmp_path) as (channel, drive):
+        bus = ["--interface", "virtual", "--channel", channel]
+        latch_host_heartbeat_lost(channel, drive)
+        before = drive.firmware.params.as_dict(writable_only=True)
+        assert _servo_tune(["tune", *bus]) == 3
+        err = capsys.readouterr().err
+        assert "node 1 has latched faults (host_heartbeat_lost; error code 0x8130" in err
+        assert "clear them with `servo-tune reset` or tune with --clear-faults; nothing was changed" in err
+        assert drive.firmware.params.as_dict(writable_only=True) == before
+        assert drive.firmware.status().faults == ("host_heartbeat_lost",)
+        assert _servo_tune(["params", "state", *bus]) == 0  # shows, changes nothing
+        assert (
+            "node 1: state fault; faults: host_heartbeat_lost; error code 0x8130" in capsys.readouterr().out
+        )
+        assert drive.firmware.status().faults == ("host_heartbeat_lost",)
+
+        assert _servo_tune(["reset", *bus]) == 0
+        out = capsys.readouterr().out
+        assert "node 1: state fault; faults: host_heartbeat_lost; error code 0x8130" in out
+        assert "commissioning session: closed" in out
+        assert "node 1: no fault latched; state disabled" in out
+        assert drive.firmware.status().state == "disabled" and drive.firmware.status().faults == ()
+
+        latch_host_heartbeat_lost(channel, drive)
+        assert _servo_tune(["tune", "--clear-faults", "--json", *bus]) == 0
+        report = json.loads(capsys.readouterr().out)
+        assert report["outcome"] == "tuned"
+        assert any(
+            m.startswith("faults cleared by the CiA 402 fault reset: host_heartbeat_lost")
+            for m in report["messages"]
+        )
+
+
+def test_reset_says_when_a_fault_stays(tmp_path, capsys, monkeypatch):
+    """A fault the drive does not clear (its cause persists): `reset` says so and exits non-zero."""
+    with drive_on_bus(tmp_path) as (channel, drive):
+        latch_host_heartbeat_lost(channel, drive)
+        monkeypatch.setattr(drive.firmware, "clear_faults", lambda: None)
+        assert _servo_tune(["reset", "--interface", "virtual", "--channel", channel]) == 1
+        assert "node 1: the faults did not clear: host_heartbeat_lost" in capsys.readouterr().out
+
+
+def test_watchdog_ms_reaches_the_session_options():
+    from tuner_host.cli import _options, build_parser
+
+    parser = build_parser()
+    assert _options(parser.parse_args(["tune", "--watchdog-ms", "2500"])).watchdog_ms == 2500
+    assert _options(parser.parse_args(["demo"])).watchdog_ms == 1000

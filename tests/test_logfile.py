@@ -546,3 +546,50 @@ def test_parse_rate():
     print(f"candump -L: {len(lines) / min(elapsed):,.0f} lines/s (first run {len(lines) / elapsed[0]:,.0f})")
     assert len(log) == len(frames) and not log.problems
     assert log.arbitration_id[-1] == frames[-1].can_id
+
+
+def _concatenated(chunks: list) -> dict[str, np.ndarray]:
+    names = ("timestamp", "arbitration_id", "is_extended", "is_remote", "is_error", "is_fd", "dlc", "line")
+    joined = {name: np.concatenate([getattr(c, name) for c in chunks]) for name in names}
+    width = max(c.data.shape[1] for c in chunks)
+    joined["data"] = np.concatenate([np.pad(c.data, ((0, 0), (0, width - c.data.shape[1]))) for c in chunks])
+    return joined
+
+
+def test_log_stream_gives_read_logs_frames_in_chunks(tmp_path, monkeypatch):
+    """iter_log reads block by block (bounded memory): its chunks together are read_log's frames, and
+    it reports the same broken lines and DROPCOUNTs."""
+    import tuner_host.logfile as logfile
+    from tuner_host.logfile import iter_log
+
+    content, frames, problems, drops, _, _ = build_odd_log()
+    path = tmp_path / "odd.log"
+    path.write_bytes(content)
+    whole = read_log(path)
+    monkeypatch.setattr(logfile, "_BLOCK_CHARS", 512)
+    stream = iter_log(path)
+    chunks = list(stream)
+    assert len(chunks) > 20 and stream.frames == len(whole) == len(frames)
+    joined = _concatenated(chunks)
+    for name, array in joined.items():
+        expected = getattr(whole, name)[:, : array.shape[1]] if name == "data" else getattr(whole, name)
+        np.testing.assert_array_equal(array, expected, err_msg=name)
+    assert [(p.line, p.reason) for p in stream.problems] == [(p.line, p.reason) for p in whole.problems]
+    assert stream.n_problems == len(problems) and stream.dropped == drops
+
+
+def test_log_stream_of_a_python_can_format_in_chunks(tmp_path, monkeypatch):
+    import tuner_host.logfile as logfile
+    from tuner_host.logfile import iter_log
+
+    frames = random_frames(500, seed=13)
+    path = tmp_path / "session.asc"
+    with can.Logger(str(path)) as logger:
+        for msg in _messages(frames):
+            logger.on_message_received(msg)
+    monkeypatch.setattr(logfile, "STREAM_CHUNK_FRAMES", 64)
+    chunks = list(iter_log(path))
+    assert len(chunks) == 8
+    whole = read_log(path)
+    for name, array in _concatenated(chunks).items():
+        np.testing.assert_array_equal(array, getattr(whole, name), err_msg=name)

@@ -29,6 +29,7 @@ import canopen
 import cantools
 import numpy as np
 import pytest
+from can.interfaces.virtual import VirtualBus
 from canopen.sdo.base import SdoVariable
 from hypothesis import HealthCheck, Phase, given, settings
 from hypothesis import strategies as st
@@ -679,7 +680,15 @@ SESSION_PARAMS = ("velocity_loop.Kp", "filter2.type", "filter2.fN", "filter2.Dz"
 SESSION_NEW = {"velocity_loop.Kp": 0.2, "filter2.type": "notch", "filter2.fN": 320.0, "filter2.Dz": 0.05}
 
 
-def test_commissioning_session_abort_and_commit(rig: Rig) -> None:
+@pytest.fixture
+def host_heartbeat(rig: Rig):
+    """The watchdog armed on HOST_ID (200 ms) and that host's heartbeat running (50 ms) during the test."""
+    task = configure_host_heartbeat(rig.network, rig.node)
+    yield task
+    task.stop()
+
+
+def test_commissioning_session_abort_and_commit(rig: Rig, host_heartbeat) -> None:
     node, fw = rig.node, rig.firmware
     before = {name: fw.get(name) for name in SESSION_PARAMS}
     assert read(node, 0x2100, 2) == 0
@@ -968,7 +977,8 @@ def test_fuzzing_keeps_the_drive_running_and_its_parameters(bench: Bench, caplog
         time.sleep(0.004)
         assert drive._rack is not None and drive._rack.error is None
         assert drive._rack._thread is not None and drive._rack._thread.is_alive()
-        assert drive.pacing_stats.ticks > before, "the firmware thread stopped ticking"
+        # ticking goes on (within 1 s: a loaded machine may hold the thread up for a few ms)
+        assert wait_for(lambda: drive.pacing_stats.ticks > before, 1.0), "the firmware thread stopped ticking"
 
     fw.set_parameters = recording_set_parameters
     try:
@@ -983,7 +993,9 @@ def test_fuzzing_keeps_the_drive_running_and_its_parameters(bench: Bench, caplog
     assert 0.8 <= rate <= 1.2, f"{ticks} ticks in {wall:.2f} s: {rate:.2f} x real time"
     assert wall > 1.0
 
-    # the SDO server still answers: a fresh expedited upload of the device type
+    # the SDO server still answers: a fresh expedited upload of the device type (in PRE-OPERATIONAL: the
+    # fuzz may have left the drive in STOPPED, where SDO is not available)
+    sender.send(0x000, bytes([0x80, NODE_ID]))
     response = raw_sdo(sender, 0x40, 0x1000, 0)
     assert response[0] == 0x43 and struct.unpack_from("<I", response, 4)[0] == DEVICE_TYPE_CIA402_SERVO
 
@@ -1081,3 +1093,340 @@ def test_two_axes_on_one_bus_answer_with_their_own_values(bench: Bench) -> None:
     assert axis2.firmware.status().tick > 0 and axis1.firmware.status().tick > 0
     ids = {m.arbitration_id for m in monitor.messages()}
     assert {0x701, 0x702, 0x581, 0x582} <= ids
+
+
+# ---------------------------------------------------------------------------------------------- 12. issue 11
+def send_extended(monitor: Monitor, can_id: int, data: bytes) -> None:
+    monitor.bus.send(can.Message(arbitration_id=can_id, data=data, is_extended_id=True))
+
+
+def responses_after(monitor: Monitor, since: int, can_id: int = 0x580 + NODE_ID) -> list[can.Message]:
+    return [m for m in monitor.messages()[since:] if m.arbitration_id == can_id]
+
+
+def test_extended_frames_are_not_canopen(rig: Rig) -> None:
+    """29-bit frames never reach NMT, SDO or RPDO1: an extended id 0 `81 00` does not reset the drive,
+    `01 00` does not start it, an extended 0x601 write is neither answered nor executed."""
+    node, fw, monitor = rig.node, rig.firmware, rig.monitor
+    write_param(node, "velocity_loop.Kp", 0.3)
+    n = len(monitor.messages())
+    send_extended(monitor, 0x000, b"\x81\x00")  # reset node, all nodes
+    send_extended(monitor, 0x000, b"\x01\x00")  # start, all nodes
+    send_extended(monitor, 0x601, sdo_request(0x23, 0x2000, 1, struct.pack("<f", 0.2))[1])
+    send_extended(monitor, 0x201, struct.pack("<Hi", 0x0F, 1000))  # RPDO1: enable, 24 rad/s
+    time.sleep(0.3)
+    assert fw.get("velocity_loop.Kp") == 0.3
+    assert rig.drive.node.nmt_state == "PRE-OPERATIONAL"
+    assert fw.status().state == "disabled"
+    assert responses_after(monitor, n) == []
+    assert [bytes(m.data) for m in responses_after(monitor, n, 0x701) if m.data[0] == 0] == []  # no boot-up
+
+
+def test_watchdog_counts_only_base_heartbeats_of_one_byte(rig: Rig) -> None:
+    """Once the host's own heartbeat stops, 29-bit frames on 0x77F and two-byte frames on 0x77F do not
+    keep the watchdog quiet: the drive restores the session and latches host_heartbeat_lost."""
+    node, fw, monitor = rig.node, rig.firmware, rig.monitor
+    before = {name: fw.get(name) for name in SESSION_PARAMS}
+    task = configure_host_heartbeat(rig.network, node)
+    try:
+        write(node, 0x2100, 1, 1)
+        session_changes(node)
+    finally:
+        task.stop()
+    end = time.monotonic() + 1.0
+    while time.monotonic() < end and fw.status().state != "fault":
+        send_extended(monitor, 0x700 + HOST_ID, b"\x05")
+        monitor.send(0x700 + HOST_ID, b"\x05\x00")
+        time.sleep(0.05)
+    assert fw.status().faults == ("host_heartbeat_lost",)
+    assert {name: fw.get(name) for name in SESSION_PARAMS} == before
+
+
+def test_sdo_in_nmt_stopped_is_neither_answered_nor_executed(rig: Rig) -> None:
+    """CiA 301: no SDO in STOPPED. A write of Kp gets no answer and changes nothing; after the NMT
+    command to PRE-OPERATIONAL the same object answers with the old value."""
+    node, fw, monitor = rig.node, rig.firmware, rig.monitor
+    kp = fw.get("velocity_loop.Kp")
+    node.nmt.state = "STOPPED"
+    assert wait_for(lambda: rig.drive.node.nmt_state == "STOPPED", timeout=1.0)
+    n = len(monitor.messages())
+    monitor.send(*sdo_request(0x23, 0x2000, 1, struct.pack("<f", 0.2)))
+    monitor.send(*sdo_request(0x40, 0x1000, 0, bytes(4)))
+    time.sleep(0.3)
+    assert responses_after(monitor, n) == []
+    assert fw.get("velocity_loop.Kp") == kp
+    node.nmt.state = "PRE-OPERATIONAL"
+    assert wait_for(lambda: rig.drive.node.nmt_state == "PRE-OPERATIONAL", timeout=1.0)
+    assert np.float32(read_param(node, "velocity_loop.Kp")) == np.float32(kp)
+
+
+def test_session_open_needs_the_armed_watchdog(rig: Rig) -> None:
+    """0x2100 sub 1 = 1 is refused (wrong state, with the reason) while 0x1016 has no producer or no time."""
+    node = rig.node
+    assert abort_code(lambda: write(node, 0x2100, 1, 1)) == ABORT_WRONG_STATE
+    assert "0x1016" in last_error(node) and "watchdog" in last_error(node)
+    write(node, 0x1016, 1, HOST_ID << 16)  # a producer, but time 0: not armed
+    assert abort_code(lambda: write(node, 0x2100, 1, 1)) == ABORT_WRONG_STATE
+    write(node, 0x1016, 1, 200)  # a time, but no producer
+    assert abort_code(lambda: write(node, 0x2100, 1, 1)) == ABORT_WRONG_STATE
+    assert read(node, 0x2100, 2) == 0 and read(node, 0x2100, 3) == 0
+
+
+def test_second_session_is_refused_and_the_first_snapshot_kept(rig: Rig, host_heartbeat) -> None:
+    """A second open while one is open is refused with the owner in the reason; the abort restores the
+    values from before the first open, not the session's present ones."""
+    node, fw = rig.node, rig.firmware
+    before = {name: fw.get(name) for name in SESSION_PARAMS}
+    write(node, 0x2100, 1, 1)
+    assert read(node, 0x2100, 3) == HOST_ID
+    session_changes(node)
+    assert abort_code(lambda: write(node, 0x2100, 1, 1)) == ABORT_WRONG_STATE
+    assert "already open" in last_error(node) and f"0x{HOST_ID:02X}" in last_error(node)
+    assert read(node, 0x2100, 3) == HOST_ID
+    write(node, 0x2100, 1, 3)  # abort
+    assert {name: fw.get(name) for name in SESSION_PARAMS} == before
+    assert read(node, 0x2100, 2) == 0 and read(node, 0x2100, 3) == 0
+
+
+def test_watchdog_cannot_be_repointed_during_a_session(rig: Rig, host_heartbeat) -> None:
+    """While a session is open, every 0x1016 write is refused (wrong state, with the reason), so no other
+    host can take over or disarm the watchdog; after the commit 0x1016 is writable again."""
+    node = rig.node
+    armed = (HOST_ID << 16) | 200
+    write(node, 0x2100, 1, 1)
+    for value in ((0x40 << 16) | 200, 0, (HOST_ID << 16) | 5000):
+        assert abort_code(lambda value=value: write(node, 0x1016, 1, value)) == ABORT_WRONG_STATE
+        assert read(node, 0x1016, 1) == armed
+    assert "session" in last_error(node) and f"0x{HOST_ID:02X}" in last_error(node)
+    write(node, 0x2100, 1, 2)  # commit
+    assert read(node, 0x2100, 3) == 0
+    write(node, 0x1016, 1, 0)
+    assert read(node, 0x1016, 1) == 0
+
+
+class NoCyclicTasksBus(VirtualBus):
+    """A bus without cyclic send tasks (python-can-remote 0.3's cannot be modified)."""
+
+    def _send_periodic_internal(self, *args, **kwargs):
+        raise can.CanOperationError("this bus has no cyclic send tasks")
+
+
+def test_heartbeat_is_sent_by_the_drive_not_a_bus_cyclic_task(bench: Bench) -> None:
+    """The drive boots and beats on a bus without cyclic tasks; each heartbeat carries the NMT state
+    after two NMT starts, and a 0x1017 write changes the period."""
+    monitor = bench.monitor()
+    network, (node,) = bench.host()
+    drive = DriveEmulator.from_plant_file(PLANT, NODE_ID, bench.tmp_path / "p.json")
+    bus = NoCyclicTasksBus(channel=bench.channel, receive_own_messages=False)
+    drive.start(bus, pacing="realtime")
+    bench._cleanups += [bus.shutdown, drive.stop]
+    for command in ("OPERATIONAL", "PRE-OPERATIONAL", "OPERATIONAL"):
+        node.nmt.state = command
+        time.sleep(0.15)
+    monitor.clear()
+    time.sleep(0.55)
+    beats = [m for m in monitor.messages() if m.arbitration_id == 0x700 + NODE_ID]
+    assert 3 <= len(beats) <= 7 and all(list(m.data) == [0x05] for m in beats), [bytes(m.data) for m in beats]
+    write(node, 0x1017, 0, 25)
+    monitor.clear()
+    time.sleep(0.5)
+    beats = [m for m in monitor.messages() if m.arbitration_id == 0x700 + NODE_ID]
+    assert 12 <= len(beats) <= 28, len(beats)
+    write(node, 0x1017, 0, 0)  # off
+    time.sleep(0.05)
+    monitor.clear()
+    time.sleep(0.3)
+    assert not [m for m in monitor.messages() if m.arbitration_id == 0x700 + NODE_ID]
+
+
+class RefusingBus(VirtualBus):
+    """A virtual bus whose send() raises can.CanOperationError (as SocketCAN's ENOBUFS) on a pattern of
+    calls: `refuse(call_number)`, counted over every call, retries included."""
+
+    def __init__(self, channel: str, refuse: Callable[[int], bool]) -> None:
+        super().__init__(channel=channel, receive_own_messages=False)
+        self.refuse = refuse
+        self.calls = 0
+        self.refused = 0
+
+    def send(self, msg: can.Message, timeout: float | None = None) -> None:
+        self.calls += 1
+        if self.refuse(self.calls):
+            self.refused += 1
+            raise can.CanOperationError("Failed to transmit: No buffer space available [Error Code 105]")
+        super().send(msg, timeout)
+
+
+def refusing_drive(bench: Bench, refuse: Callable[[int], bool]) -> tuple[DriveEmulator, RefusingBus]:
+    drive = DriveEmulator.from_plant_file(PLANT, NODE_ID, bench.tmp_path / "p.json")
+    bus = RefusingBus(bench.channel, refuse)
+    drive.start(bus, pacing="realtime")
+    bench._cleanups += [bus.shutdown, drive.stop]
+    return drive, bus
+
+
+def test_a_full_transmit_queue_delays_the_stream_but_loses_nothing(bench: Bench) -> None:
+    """Bursts of 13 refused sends in every 97 (ENOBUFS under load): the drive waits and sends again, so
+    every stream tick from the start tick on arrives exactly once and in order; 0 frames lost, and the
+    waits are counted (0x2120 sub 7 and 8)."""
+    monitor = bench.monitor()
+    network, (node,) = bench.host()
+    drive, bus = refusing_drive(bench, lambda call: call % 97 < 13)
+    node.nmt.state = "OPERATIONAL"
+    assert wait_for(lambda: drive.node.nmt_state == "OPERATIONAL", timeout=1.0)
+    write(node, 0x2120, 1, 1)
+    start_tick = read(node, 0x2120, 6)
+    time.sleep(1.0)
+    write(node, 0x2120, 1, 0)
+    time.sleep(0.1)
+    payload = frames_from_messages(monitor.messages(), NODE_ID)
+    stream = decode_frames(payload, STREAM_SCALE_VELOCITY, 1, first_tick=start_tick)
+    assert len(stream) > 0.5 * VELOCITY_LOOP_HZ
+    assert stream.lost == 0
+    assert np.array_equal(stream.tick, start_tick + np.arange(len(stream)))
+    assert read(node, 0x2120, 5) == 0
+    assert bus.refused > 100
+    assert read(node, 0x2120, 7) == drive.node.counters.waits > 0
+    assert read(node, 0x2120, 8) >= 1
+
+
+def test_an_unusable_bus_does_not_hang_the_drive(bench: Bench) -> None:
+    """A bus that takes no frame at all: after about 1 s of waiting the drive gives frames up (counted
+    as lost), keeps ticking, and its watchdog still restores the session and latches the fault."""
+    network, (node,) = bench.host()
+    refusing = threading.Event()
+    drive, bus = refusing_drive(bench, lambda call: refusing.is_set())
+    fw = drive.firmware
+    before = {name: fw.get(name) for name in SESSION_PARAMS}
+    task = configure_host_heartbeat(network, node)
+    try:
+        write(node, 0x2100, 1, 1)
+        session_changes(node)
+        node.nmt.state = "OPERATIONAL"
+        enable(node)
+        write(node, 0x2120, 1, 1)
+        refusing.set()
+    finally:
+        task.stop()
+    assert wait_for(lambda: fw.status().faults == ("host_heartbeat_lost",), timeout=5.0)
+    assert {name: fw.get(name) for name in SESSION_PARAMS} == before
+    ticks = drive.pacing_stats.ticks
+    assert wait_for(lambda: drive.pacing_stats.ticks > ticks + 400, timeout=2.0), "the firmware stopped"
+    assert drive._rack.error is None
+    counters = drive.node.counters
+    assert counters.lost > 0 and counters.waits >= 1
+    assert counters.wait_s >= 0.9  # it waited about BUS_UNUSABLE_S before giving frames up
+
+
+def stream_on(rig: Rig) -> int:
+    """NMT start and the stream enabled; the start tick."""
+    rig.node.nmt.state = "OPERATIONAL"
+    assert wait_for(lambda: rig.drive.node.nmt_state == "OPERATIONAL", timeout=1.0)
+    write(rig.node, 0x2120, 1, 1)
+    return read(rig.node, 0x2120, 6)
+
+
+def test_watchdog_stops_the_stream(rig: Rig) -> None:
+    """The host dies with the stream on: the stream stops within the watchdog time (200 ms, plus a
+    generous margin for a loaded machine) and stays off."""
+    node, monitor = rig.node, rig.monitor
+    task = configure_host_heartbeat(rig.network, node)
+    try:
+        write(node, 0x2100, 1, 1)
+        stream_on(rig)
+        assert monitor.wait(lambda m: m.arbitration_id == 0x281, 100, timeout=2.0)
+    finally:
+        task.stop()
+    stopped_at = time.time()  # the virtual bus stamps frames with time.time()
+    assert wait_for(lambda: rig.firmware.status().state == "fault", timeout=2.0)
+    time.sleep(0.1)
+    last = max(m.timestamp for m in monitor.messages() if m.arbitration_id == 0x281)
+    assert last - stopped_at < 0.2 + 0.5, f"stream frames {last - stopped_at:.3f} s after the host died"
+    assert read(node, 0x2120, 1) == 0
+    monitor.clear()
+    time.sleep(0.3)
+    assert not [m for m in monitor.messages() if m.arbitration_id == 0x281]
+
+
+def test_stream_enable_always_restarts_with_a_fresh_start_tick(rig: Rig) -> None:
+    """Writing 1 to an enabled stream restarts it: a later start tick (sub 6), and the first frame after
+    the write's answer carries exactly that tick."""
+    node, monitor = rig.node, rig.monitor
+    first = stream_on(rig)
+    time.sleep(0.3)
+    n = len(monitor.messages())
+    write(node, 0x2120, 1, 1)
+    second = read(node, 0x2120, 6)
+    assert second >= first + 0.2 * VELOCITY_LOOP_HZ
+    time.sleep(0.1)
+    after = monitor.messages()[n:]
+    address = struct.pack("<HB", 0x2120, 1)
+    answer = next(i for i, m in enumerate(after) if m.arbitration_id == 0x581 and m.data[1:4] == address)
+    payload = frames_from_messages(after[answer + 1 :], NODE_ID)
+    counter = int(payload[0].view("<u8")[0]) % COUNTER_MODULO
+    assert counter == second % COUNTER_MODULO
+    assert decode_frames(payload, STREAM_SCALE_VELOCITY, 1, first_tick=second).lost == 0
+
+
+def test_cia402_fault_reset_clears_host_heartbeat_lost(rig: Rig) -> None:
+    """After the watchdog latched host_heartbeat_lost, 0x6040 = 0x00 then 0x80 over SDO clears it: EMCY
+    0x0000 is sent, the fault bits, 0x1001 and 0x603F read 0, and the drive enables again."""
+    node, fw = rig.node, rig.firmware
+    task = configure_host_heartbeat(rig.network, node)
+    try:
+        enable(node)
+        time.sleep(0.2)  # monitoring starts with the first heartbeat received
+    finally:
+        task.stop()
+    wait_emcy(node, EMCY_HEARTBEAT, timeout=2.0)
+    assert fw.status().faults == ("host_heartbeat_lost",) and read(node, 0x603F) == EMCY_HEARTBEAT
+    n_log = len(node.emcy.log)
+    write(node, 0x6040, 0, 0x00)
+    write(node, 0x6040, 0, 0x80)
+    wait_emcy(node, 0x0000, timeout=2.0, since=n_log)
+    assert fw.status().state == "disabled" and fw.status().faults == ()
+    assert read(node, 0x2130, 2) == 0 and read(node, 0x1001) == 0 and read(node, 0x603F) == 0
+    enable(node)
+    assert fw.status().state == "enabled"
+
+
+@pytest.mark.parametrize(("index", "subindex"), [(0x2120, 1), (0x2120, 3), (0x2110, 1)])
+def test_flags_accept_only_0_and_1(rig: Rig, index: int, subindex: int) -> None:
+    """Stream enable, include current and the excitation command refuse 2..255 (value too high, with the
+    reason in the last error) and change nothing."""
+    node = rig.node
+    write_param(node, "excitation.kind", "prbs")
+    write_param(node, "excitation.amplitude", 1.0)
+    enable(node)
+    for value in (2, 255):
+        assert abort_code(lambda value=value: write(node, index, subindex, value)) == ABORT_TOO_HIGH
+        assert f"must be 0 or 1 (got {value})" in last_error(node)
+    assert read(node, 0x2120, 1) == 0 and read(node, 0x2120, 3) == 0 and read(node, 0x2110, 2) == 0
+
+
+def test_a_session_is_watched_from_its_opening(rig: Rig) -> None:
+    """A host that opens a session and dies before its first heartbeat: the watchdog runs from the
+    opening on, so the drive restores the session and latches host_heartbeat_lost."""
+    node, fw = rig.node, rig.firmware
+    before = {name: fw.get(name) for name in SESSION_PARAMS}
+    write(node, 0x1016, 1, (HOST_ID << 16) | 200)  # armed, but no heartbeat of HOST_ID ever comes
+    write(node, 0x2100, 1, 1)
+    session_changes(node)
+    assert wait_for(lambda: fw.status().faults == ("host_heartbeat_lost",), timeout=2.0)
+    assert {name: fw.get(name) for name in SESSION_PARAMS} == before
+
+
+def test_nmt_reset_communication_aborts_the_session_and_disarms_the_watchdog(
+    rig: Rig, host_heartbeat
+) -> None:
+    """NMT reset communication gives 0x1016 its power-on value 0; the open session, which the watchdog
+    then no longer guards, is aborted (its snapshot restored)."""
+    node, fw = rig.node, rig.firmware
+    before = {name: fw.get(name) for name in SESSION_PARAMS}
+    write(node, 0x2100, 1, 1)
+    session_changes(node)
+    node.nmt.send_command(0x82)
+    assert wait_for(lambda: rig.drive.node.nmt_state == "PRE-OPERATIONAL", timeout=1.0)
+    assert wait_for(lambda: {name: fw.get(name) for name in SESSION_PARAMS} == before, timeout=1.0)
+    assert read(node, 0x1016, 1) == 0
+    assert read(node, 0x2100, 2) == 0 and read(node, 0x2100, 3) == 0

@@ -261,14 +261,21 @@ def test_standard_compounds(od):
     assert isinstance(identity, ODRecord) and identity[0].default == 4
     assert [identity[i].access_type for i in range(1, 5)] == ["ro"] * 4
     assert all(identity[i].data_type == dt.UNSIGNED32 for i in range(1, 5))
-    session = {0x2100: 2, 0x2110: 4, 0x2120: 6, 0x2130: 4}
+    session = {0x2100: 3, 0x2110: 4, 0x2120: 8, 0x2130: 4}
     for index, highest in session.items():
         assert od[index][0].default == highest == len(od[index]) - 1, hex(index)
     assert od[0x2100][1].writable and not od[0x2100][2].writable
+    owner = od["session"]["owner"]
+    assert (owner.index, owner.subindex) == (0x2100, 3)
+    assert (owner.data_type, owner.access_type) == (dt.UNSIGNED8, "ro")
     # commands are write-only: reading one is refused with abort 0x06010001
     assert not od[0x2100][1].readable and not od[0x2110][1].readable
     assert od["stream"]["decimation"].default == 1
-    assert od[0x2120][4].data_type == dt.UNSIGNED32 and not od[0x2120][5].writable
+    assert (od["stream"]["enable"].min, od["stream"]["enable"].max) == (0, 1)
+    counters = ("frames_sent", "frames_lost", "start_tick", "send_waits", "send_wait_ms")
+    for subindex, name in enumerate(counters, start=4):
+        assert od["stream"][name].subindex == subindex
+        assert od["stream"][name].data_type == dt.UNSIGNED32 and not od["stream"][name].writable
 
 
 def test_object_names_unique(od):

@@ -5,6 +5,7 @@ from __future__ import annotations
 import copy
 import dataclasses
 import math
+import tomllib
 from collections.abc import Callable
 from pathlib import Path
 from typing import Any
@@ -16,7 +17,11 @@ import scipy.signal
 from hypothesis import given, settings
 from hypothesis import strategies as st
 
+from drive_emulator.firmware import Firmware
+from drive_emulator.object_dictionary import build_object_dictionary, encode_value
+from drive_emulator.params import parameter_table
 from drive_emulator.plant import (
+    FIELD_RANGES,
     DriveHardware,
     Load,
     Motor,
@@ -553,6 +558,39 @@ def _backlash_on(n: int) -> Callable[[dict[str, Any]], None]:
     return _set(("load",), [{"J": 1e-4, "c": 100.0, "d": 0.01, "backlash": 1e-3} for _ in range(n)])
 
 
+def _range_bounds() -> list[tuple[str, Callable[[dict[str, Any]], None]]]:
+    """Every plant-file key at the lowest and the highest value its range allows (a value just above an
+    open lower bound), one key at a time, in the two-mass plant with friction and backlash."""
+    cases = []
+    for key, allowed in FIELD_RANGES.items():
+        table, name = key.split(".")
+        path = (table,) if table != "load" else ("load", 0)
+        low = allowed.low if not allowed.low_open else allowed.high * 1e-3
+        for value in (low, allowed.high):
+            value = int(value) if allowed.integer else float(value)
+            cases.append((f"{key}={value:g}", _set((*path, name), value)))
+    return cases
+
+
+@pytest.mark.parametrize(("mutate"), [c[1] for c in _range_bounds()], ids=[c[0] for c in _range_bounds()])
+def test_every_range_bound_gives_a_working_drive(mutate: Callable[[dict[str, Any]], None]) -> None:
+    """At each bound the plant loads, every parameter of its drive fits its object (REAL32 or INTEGER32:
+    the object dictionary builds), and 50 ms of enabled running leave the plant state finite (no
+    bad_plant_state)."""
+    data = tomllib.loads((PLANTS_DIR / "two-mass-1to5-friction-backlash.toml").read_text())
+    mutate(data)
+    plant = plant_from_dict(data)
+    od = build_object_dictionary(plant)
+    for spec in parameter_table(plant):
+        assert encode_value(spec, spec.default) == od[spec.group][spec.name.split(".", 1)[1]].default
+    firmware = Firmware(plant)
+    firmware.enable()
+    firmware.command_velocity(1.0)
+    firmware.run(200)
+    assert "bad_plant_state" not in firmware.status().faults
+    assert np.all(np.isfinite(firmware.plant_state()))
+
+
 BAD_CASES: list[tuple[str, Callable[[dict[str, Any]], None], str, str]] = [
     # (id, mutation, dotted key, fragment of the rule)
     ("unknown-motor-key", _set(("motor", "foo"), 1.0), "motor.foo", "unknown key (allowed: J, kt, R, L"),
@@ -564,17 +602,61 @@ BAD_CASES: list[tuple[str, Callable[[dict[str, Any]], None], str, str]] = [
     ("missing-encoder", _delete(("drive", "encoder_counts")), "drive.encoder_counts", "required key missing"),
     ("missing-name", _delete(("name",)), "name", "required key missing"),
     ("missing-drive", _delete(("drive",)), "drive", "required key missing"),
-    ("zero-motor-J", _set(("motor", "J"), 0.0), "motor.J", "must be > 0 (got 0.0)"),
-    ("negative-motor-J", _set(("motor", "J"), -1.5e-4), "motor.J", "must be > 0 (got -0.00015)"),
-    ("negative-load-c", _set(("load", 0, "c"), -3.0), "load[0].c", "must be > 0 (got -3.0)"),
-    ("zero-load-c", _set(("load", 0, "c"), 0), "load[0].c", "must be > 0 (got 0)"),
-    ("zero-load-J", _set(("load", 0, "J"), 0.0), "load[0].J", "must be > 0"),
-    ("negative-load-d", _set(("load", 0, "d"), -0.01), "load[0].d", "must be >= 0 (got -0.01)"),
-    ("negative-backlash", _set(("load", 0, "backlash"), -1e-3), "load[0].backlash", "must be >= 0"),
-    ("negative-noise", _set(("drive", "velocity_noise"), -1.0), "drive.velocity_noise", "must be >= 0"),
-    ("zero-i_max", _set(("motor", "i_max"), 0.0), "motor.i_max", "must be > 0"),
-    ("fast-current-loop", _set(("drive", "current_loop_hz"), 5000.0), "drive.current_loop_hz", "<= 4000"),
-    ("zero-current-loop", _set(("drive", "current_loop_hz"), 0.0), "drive.current_loop_hz", "must be > 0"),
+    ("zero-motor-J", _set(("motor", "J"), 0.0), "motor.J", "must be in [1e-07, 1000] kg m^2 (got 0.0)"),
+    (
+        "negative-motor-J",
+        _set(("motor", "J"), -1.5e-4),
+        "motor.J",
+        "must be in [1e-07, 1000] kg m^2 (got -0.00015)",
+    ),
+    (
+        "negative-load-c",
+        _set(("load", 0, "c"), -3.0),
+        "load[0].c",
+        "must be in [0.001, 1e+09] Nm/rad (got -3.0)",
+    ),
+    ("zero-load-c", _set(("load", 0, "c"), 0), "load[0].c", "must be in [0.001, 1e+09] Nm/rad (got 0)"),
+    ("zero-load-J", _set(("load", 0, "J"), 0.0), "load[0].J", "must be in [1e-07, 1000] kg m^2"),
+    (
+        "negative-load-d",
+        _set(("load", 0, "d"), -0.01),
+        "load[0].d",
+        "must be in [0, 1e+06] Nm s/rad (got -0.01)",
+    ),
+    ("negative-backlash", _set(("load", 0, "backlash"), -1e-3), "load[0].backlash", "must be in [0, 1] rad"),
+    ("negative-noise", _set(("drive", "velocity_noise"), -1.0), "drive.velocity_noise", "must be in [0, 10]"),
+    ("zero-i_max", _set(("motor", "i_max"), 0.0), "motor.i_max", "must be in [0.001, 10000] A"),
+    (
+        "fast-current-loop",
+        _set(("drive", "current_loop_hz"), 5000.0),
+        "drive.current_loop_hz",
+        "must be in (0, 4000] Hz, well below the 16 kHz current sampling (got 5000.0)",
+    ),
+    ("zero-current-loop", _set(("drive", "current_loop_hz"), 0.0), "drive.current_loop_hz", "(0, 4000] Hz"),
+    # physically meaningless magnitudes: refused at load time, not a drive faulted for ever
+    ("tiny-motor-J", _set(("motor", "J"), 1e-300), "motor.J", "must be in [1e-07, 1000] kg m^2 (got 1e-300)"),
+    (
+        "huge-load-J",
+        _set(("load", 0, "J"), 1e4),
+        "load[0].J",
+        "must be in [1e-07, 1000] kg m^2 (got 10000.0)",
+    ),
+    ("huge-load-c", _set(("load", 0, "c"), 1e300), "load[0].c", "[0.001, 1e+09] Nm/rad (got 1e+300)"),
+    ("huge-i_max", _set(("motor", "i_max"), 1e40), "motor.i_max", "[0.001, 10000] A (got 1e+40)"),
+    ("huge-L", _set(("motor", "L"), 1e30), "motor.L", "must be in [1e-07, 10] H (got 1e+30)"),
+    ("tiny-R", _set(("motor", "R"), 1e-30), "motor.R", "must be in [0.0001, 1000] ohm (got 1e-30)"),
+    ("huge-kt", _set(("motor", "kt"), 1e39), "motor.kt", "must be in [0.001, 1000] Nm/A"),
+    ("huge-motor-b", _set(("motor", "b"), 1e39), "motor.b", "must be in [0, 10000] Nm s/rad"),
+    ("huge-coulomb", _set(("load", 0, "coulomb"), 1e39), "load[0].coulomb", "must be in [0, 100000] Nm"),
+    ("huge-dc-bus", _set(("drive", "dc_bus_v"), 1e39), "drive.dc_bus_v", "must be in [1, 2000] V"),
+    ("huge-backlash", _set(("load", 0, "backlash"), 7.0), "load[0].backlash", "must be in [0, 1] rad"),
+    ("huge-d", _set(("load", 0, "d"), 1e39), "load[0].d", "must be in [0, 1e+06] Nm s/rad"),
+    (
+        "encoder-beyond-integer32",
+        _set(("drive", "encoder_counts"), 2**31),
+        "drive.encoder_counts",
+        "must be in [4, 2.14748e+09] counts/rev (got 2147483648)",
+    ),
     ("string-number", _set(("motor", "R"), "2.0"), "motor.R", "must be a number (got str '2.0')"),
     ("string-load-J", _set(("load", 0, "J"), "heavy"), "load[0].J", "must be a number (got str"),
     (
@@ -589,7 +671,7 @@ BAD_CASES: list[tuple[str, Callable[[dict[str, Any]], None], str, str]] = [
         "drive.encoder_counts",
         "must be an integer",
     ),
-    ("few-encoder-counts", _set(("drive", "encoder_counts"), 2), "drive.encoder_counts", "must be >= 4"),
+    ("few-encoder-counts", _set(("drive", "encoder_counts"), 2), "drive.encoder_counts", "must be in [4, "),
     ("bool-number", _set(("motor", "kt"), True), "motor.kt", "must be a number (got bool True)"),
     ("bool-encoder", _set(("drive", "encoder_counts"), True), "drive.encoder_counts", "must be an integer"),
     ("bool-optional", _set(("load", 0, "b"), False), "load[0].b", "must be a number (got bool False)"),
@@ -601,7 +683,12 @@ BAD_CASES: list[tuple[str, Callable[[dict[str, Any]], None], str, str]] = [
     ("load-entry-not-table", _set(("load",), [1.0]), "load[0]", "must be a table"),
     ("too-many-loads", _many_loads(8), "load", "at most 7 entries"),
     ("too-much-backlash", _backlash_on(4), "load[3].backlash", "at most 3 couplings may have backlash"),
-    ("second-load-bad", lambda d: d["load"].append({"J": 1e-4, "c": -1.0, "d": 0.0}), "load[1].c", "> 0"),
+    (
+        "second-load-bad",
+        lambda d: d["load"].append({"J": 1e-4, "c": -1.0, "d": 0.0}),
+        "load[1].c",
+        "(got -1.0)",
+    ),
 ]
 
 
@@ -639,7 +726,7 @@ def test_exact_message_format(tmp_path: Path) -> None:
     path = write_plant(tmp_path, data, name="x.toml")
     with pytest.raises(PlantFileError) as info:
         load_plant(path)
-    assert str(info.value) == f"{path}: key 'load[0].c': must be > 0 (got -3.0)"
+    assert str(info.value) == f"{path}: key 'load[0].c': must be in [0.001, 1e+09] Nm/rad (got -3.0)"
 
 
 def test_default_dict_source_in_message() -> None:
@@ -697,3 +784,17 @@ def test_round_trip_through_toml(tmp_path: Path) -> None:
     from_file = load_plant(path)
     from_dict = plant_from_dict(data, source=str(path))
     assert from_file == from_dict
+
+
+def test_drive_emulator_run_refuses_a_plant_with_an_absurd_current(tmp_path: Path, capsys) -> None:
+    """`drive-emulator run` on a plant with i_max = 1e40 A stops at once with exit status 2 and names the
+    file, the key and the allowed range (it used to fail later with "does not fit REAL32")."""
+    from drive_emulator.cli import main
+
+    data = base_data(1)
+    data["motor"]["i_max"] = 1e40
+    path = write_plant(tmp_path, data)
+    channel = f"refused-{tmp_path.name}"
+    assert main(["run", "--plant", str(path), "--interface", "virtual", "--channel", channel]) == 2
+    err = capsys.readouterr().err
+    assert f"{path}: key 'motor.i_max': must be in [0.001, 10000] A (got 1e+40)" in err, err

@@ -11,22 +11,17 @@ from pathlib import Path
 import can
 import numpy as np
 import pytest
-from sessions import tune
 
 from tuner_host.cli import analyse_frames, main, play
 from tuner_host.logfile import read_log
 from tuner_host.replay import Frames, ReplayError
 from tuner_host.report import complex_from_json
 
-ROOT = Path(__file__).resolve().parent.parent
-
 
 @pytest.fixture(scope="module")
-def live(tmp_path_factory):
-    """A live session on the default plant, with its report and CAN log."""
-    tmp = tmp_path_factory.mktemp("live")
-    report, _ = tune(ROOT / "plants" / "montech-belt.toml", tmp)
-    return report, tmp / "report" / "session.log", tmp
+def live(live_session):
+    """A live session on the default plant, with its report and CAN log (one per test run)."""
+    return live_session
 
 
 def replay(path: Path, **kwargs) -> dict:
@@ -51,12 +46,12 @@ def assert_same(replayed: dict, live: dict) -> None:
 
 
 def test_replay_of_the_candump_log_is_bit_for_bit(live):
-    report, log, _ = live
+    report, log = live
     assert_same(replay(log), report)
 
 
 def test_replay_command_writes_the_same_report(live, tmp_path, capsys):
-    report, log, _ = live
+    report, log = live
     assert main(["replay", str(log), "--node-id", "1", "--report", str(tmp_path / "r"), "--json"]) == 0
     printed = json.loads(capsys.readouterr().out)
     assert printed["result"] == report["result"]
@@ -67,7 +62,7 @@ def test_replay_command_writes_the_same_report(live, tmp_path, capsys):
 @pytest.mark.parametrize("suffix", [".asc", ".blf"])
 def test_replay_of_python_can_formats(live, tmp_path, suffix):
     """The same traffic written by python-can's Logger as asc / blf replays to the same result."""
-    report, log, _ = live
+    report, log = live
     path = tmp_path / f"session{suffix}"
     with can.Logger(str(path)) as writer:
         for message in can.LogReader(str(log)):
@@ -95,7 +90,7 @@ def _damaged(lines: list[str], rng: np.random.Generator) -> list[str]:
 
 
 def test_replay_of_a_damaged_log(live, tmp_path):
-    report, log, _ = live
+    report, log = live
     lines = log.read_text().splitlines()
     damaged = tmp_path / "damaged.log"
     damaged.write_text("\n".join(_damaged(lines, np.random.default_rng(1))) + "\n")
@@ -107,19 +102,56 @@ def test_replay_of_a_damaged_log(live, tmp_path):
     assert replayed["replay"]["foreign_frames"] > 0 if "foreign_frames" in replayed["replay"] else True
 
 
-def test_replay_reports_lost_stream_frames(live, tmp_path):
-    """5 % of the stream frames removed: the loss is reported per measurement; the result stays close."""
-    report, log, _ = live
-    rng = np.random.default_rng(2)
-    lines = [ln for ln in log.read_text().splitlines() if not (" 281#" in ln and rng.random() < 0.05)]
-    cut = tmp_path / "lossy.log"
-    cut.write_text("\n".join(lines) + "\n")
-    replayed = replay(cut)
-    shares = [m["lost_share"] for m in replayed["replay"]["measurements"]]
-    assert all(0.02 < s < 0.08 for s in shares), shares
-    assert replayed["result"]["Kp"] == pytest.approx(report["result"]["Kp"], rel=0.05)
-    lost = [m["lost"] for m in replayed["replay"]["measurements"]]
-    assert replayed["measurement"]["lost_samples"] == lost[-2]  # the open-loop one
+def _stream_window_rows(lines: list[str]) -> list[list[int]]:
+    """Line indices of the stream frames of each stream window (stream on ... stream off)."""
+    windows, current = [], None
+    for i, line in enumerate(lines):
+        if " 601#2F20210101" in line:
+            current = []
+            windows.append(current)
+        elif " 601#2F20210100" in line:
+            current = None
+        elif current is not None and " 281#" in line:
+            current.append(i)
+    return windows
+
+
+def test_replay_reports_lost_stream_frames(live, tmp_path, capsys):
+    """2 % of the verification's stream frames removed: within the live rule (5 %), the loss is
+    reported for that measurement, and the result (designed from the open loop) is the live one."""
+    report, log = live
+    lines = log.read_text().splitlines()
+    longest = max(len(w) for w in _stream_window_rows(lines))
+    verification = [w for w in _stream_window_rows(lines) if len(w) > 0.9 * longest][-1]
+    gone = set(verification[100::50])
+    lossy = tmp_path / "lossy.log"
+    lossy.write_text("\n".join(ln for i, ln in enumerate(lines) if i not in gone) + "\n")
+    assert main(["replay", str(lossy), "--json"]) == 0
+    captured = capsys.readouterr()
+    replayed = json.loads(captured.out)
+    assert replayed["result"] == report["result"] and replayed["outcome"] == "tuned"
+    last = replayed["replay"]["measurements"][-1]
+    assert 0.015 < last["lost_share"] < 0.025 and last["lost"] <= len(gone)
+    assert f"{last['lost']} samples lost ({100 * last['lost_share']:.2f} %)" in captured.err
+
+
+def test_replay_in_small_chunks_is_bit_for_bit(live, monkeypatch):
+    """The log read in 4 kB blocks (SDO transfers and stream windows across chunk boundaries)
+    replays to the same result and FRFs as in one piece."""
+    import tuner_host.logfile as logfile
+    from tuner_host.logfile import iter_log
+    from tuner_host.replay import LogReplay, replay_session
+
+    report, log = live
+    monkeypatch.setattr(logfile, "_BLOCK_CHARS", 4096)
+    replay_ = LogReplay(1)
+    sessions, chunks = [], 0
+    for chunk in iter_log(log):
+        chunks += 1
+        sessions += replay_.feed(Frames.from_log(chunk))
+    sessions += replay_.finish()
+    assert chunks > 500 and len(sessions) == 1
+    assert_same(replay_session(sessions[0]), report)
 
 
 def test_a_log_without_a_measurement_says_so(tmp_path, capsys):
@@ -135,7 +167,7 @@ def test_a_log_without_a_measurement_says_so(tmp_path, capsys):
 def test_playback_to_a_listener_equals_the_offline_replay(live, capsys):
     """Playback onto one virtual bus, `servo-tune listen` on another handle of it: the listener's
     result equals the live (and so the offline) one."""
-    report, log, _ = live
+    report, log = live
     channel = f"play-{uuid.uuid4().hex}"
     outcome: dict = {}
 
@@ -164,3 +196,43 @@ def test_playback_to_a_listener_equals_the_offline_replay(live, capsys):
     listened = json.loads(capsys.readouterr().out)
     assert listened["result"] == report["result"]
     assert listened["verified"] == json.loads(json.dumps(report["verified"]))
+
+
+def _with_passive_stream(lines: list[str], frames: int) -> str:
+    """The session log followed by `frames` of node 1's stream outside any session (a stream left on)."""
+    from drive_emulator.stream import pack_velocity_frames
+
+    channel = lines[0].split()[1]
+    tick = np.arange(frames, dtype=np.int64)
+    data = pack_velocity_frames(tick, np.zeros(frames), np.sin(tick / 100.0))
+    hexes = np.char.upper(np.char.mod("%016x", data.view(">u8").reshape(frames))).tolist()
+    t0 = float(lines[-1][1 : lines[-1].index(")")]) + 1.0
+    passive = [f"({t0 + k / 4000:.6f}) {channel} 281#{h} R" for k, h in enumerate(hexes)]
+    return "\n".join([*lines, *passive]) + "\n"
+
+
+def test_replay_memory_does_not_grow_with_the_stream(live, tmp_path, capsys, monkeypatch):
+    """Replay streams the log: the session followed by ten times the passive stream (200,000 frames
+    instead of 20,000) peaks (tracemalloc) within 10 % of the same memory (before: every frame of the
+    log was held as arrays, about 60 bytes each)."""
+    import tracemalloc
+
+    import tuner_host.logfile as logfile
+
+    # blocks of 256 kB: the parse's own peak stays well below the analysis', which is the same for both
+    monkeypatch.setattr(logfile, "_BLOCK_CHARS", 1 << 18)
+    _, log = live
+    lines = log.read_text().splitlines()
+    peaks = []
+    for frames in (20_000, 200_000):
+        path = tmp_path / f"passive{frames}.log"
+        path.write_text(_with_passive_stream(lines, frames))
+        tracemalloc.start()
+        try:
+            assert main(["replay", str(path)]) == 0
+            peaks.append(tracemalloc.get_traced_memory()[1])
+        finally:
+            tracemalloc.stop()
+        path.unlink()
+    capsys.readouterr()
+    assert peaks[1] < 1.1 * peaks[0], [p / 2**20 for p in peaks]

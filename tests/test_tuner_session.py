@@ -3,23 +3,23 @@
 from __future__ import annotations
 
 import dataclasses
+import errno
 import json
 import os
+import re
 import signal
-import socket
 import subprocess
 import sys
 import threading
 import time
 import uuid
-from contextlib import contextmanager
 from pathlib import Path
 
 import can
 import canopen
 import numpy as np
 import pytest
-from sessions import bench, tune
+from sessions import ENV, bench, hub_and_drive, tune
 
 from drive_emulator import kernel
 from drive_emulator.firmware import Firmware
@@ -120,7 +120,12 @@ def test_montech_session_outputs(montech_report):
     }
     # the CAN log is a candump -L file that python-can reads back, with both directions in it
     ids = {m.arbitration_id for m in can.LogReader(str(folder / "session.log"))}
-    assert {0x601, 0x581, 0x281, 0x77F, 0x701} <= ids
+    assert {0x601, 0x581, 0x281, 0x700 + written["host_node_id"], 0x701} <= ids
+    assert written["host_node_id"] in range(0x40, 0x80)
+    assert (
+        f"host node id 0x{written['host_node_id']:02X} (chosen: no heartbeat of it on the bus)"
+        in written["messages"]
+    )
     # the drive holds what the report says, and is left disabled
     assert firmware.params.get("velocity_loop.Kp") == pytest.approx(report["result"]["Kp"], rel=1e-6)
     assert firmware.status().state == "disabled" and not firmware.status().exciting
@@ -204,6 +209,7 @@ def test_rollback_on_a_drive_fault(tmp_path):
         tmp_path, lambda drive, client, session: drive.firmware.raise_fault(kernel.FAULT_OVERSPEED)
     )
     assert "fault" in str(error) and "restored" in str(error)
+    assert "drive disabled, excitation off (read back)" in str(error)
     assert_restored(firmware, original)
 
 
@@ -222,66 +228,112 @@ def test_rollback_on_a_heartbeat_gap(tmp_path):
 
 
 def test_rollback_on_lost_samples(tmp_path, monkeypatch):
-    """The host loses 20 % of the stream frames: the measurement is refused and everything restored."""
+    """The host loses 20 % of the stream frames: the measurement is tried 3 times, then refused and
+    everything restored."""
     rng = np.random.default_rng(1)
-    receive = StreamCapture.on_message_received
+    receive, stop = StreamCapture.on_message_received, StreamCapture.stop
+    captures = []
 
     def lossy(self, msg):
         if rng.random() > 0.2:
             receive(self, msg)
 
+    def counted_stop(self):
+        captures.append(1)
+        return stop(self)
+
     monkeypatch.setattr(StreamCapture, "on_message_received", lossy)
+    monkeypatch.setattr(StreamCapture, "stop", counted_stop)
     error, firmware, original = _run_with(tmp_path, lambda *a: None)
-    assert "lost samples" in str(error)
+    assert "lost samples" in str(error) and "in measurement ranging after 3 tries" in str(error)
+    assert len(captures) == 3
     assert_restored(firmware, original)
 
 
+def test_a_measurement_that_lost_samples_once_is_measured_again(tmp_path, monkeypatch):
+    """The host drops 20 % of the stream in the first open-loop capture only: that measurement is
+    repeated with the same settings, the session ends tuned and its messages say so."""
+    rng = np.random.default_rng(2)
+    receive, stop, capture = StreamCapture.on_message_received, StreamCapture.stop, TuningSession._capture
+    lossy = {"armed": False, "done": False}
+
+    def first_open_loop_lossy(self, name, *args, **kwargs):
+        lossy["armed"] = name == "open_loop" and not lossy["done"]
+        return capture(self, name, *args, **kwargs)
+
+    def dropping(self, msg):
+        if not (lossy["armed"] and rng.random() < 0.2):
+            receive(self, msg)
+
+    def stop_once(self):
+        lossy["done"] |= lossy["armed"]
+        lossy["armed"] = False
+        return stop(self)
+
+    monkeypatch.setattr(TuningSession, "_capture", first_open_loop_lossy)
+    monkeypatch.setattr(StreamCapture, "on_message_received", dropping)
+    monkeypatch.setattr(StreamCapture, "stop", stop_once)
+    report, firmware = tune(PLANTS / "rigid-motor.toml", tmp_path)
+    assert lossy["done"]
+    assert report["outcome"] == "tuned"
+    again = [m for m in report["messages"] if "measuring again" in m]
+    assert len(again) == 1, report["messages"]
+    assert re.fullmatch(
+        r"measurement open_loop lost \d+ of \d+ samples \((1\d|2\d)\.\d %\); measuring again \(try 2 of 3\)",
+        again[0],
+    ), again
+    assert report["measurement"]["lost_samples"] == 0
+
+
+def test_counter_progression_leaves_out_stray_and_repeated_frames_not_gaps():
+    """One frame far ahead or behind the counter's progression, and a repeated counter, are left out;
+    a real gap (lost samples) is kept, also across the counter's wrap."""
+    from tuner_host.capture import CounterProgression
+
+    counters = [16380, 16381, 9000, 16382, 16383, 16383, 0, 16000, 1, 2, 40, 41, 42]
+    expected = [16380, 16381, 16382, 16383, 0, 1, 2, 40, 41, 42]
+    progression = CounterProgression()
+    kept, held = [], None
+    for counter in counters:
+        held_accepted, accepted = progression.offer(counter)
+        if held_accepted:
+            kept.append(held)
+        if accepted:
+            kept.append(counter)
+        held = counter if progression.holding else None
+    assert kept == expected
+    assert progression.foreign == 3  # 9000, the repeated 16383, 16000
+    assert progression.advance == (42 - 16380) % 16384
+
+
+def test_a_stray_frame_on_the_stream_id_is_left_out(tmp_path):
+    """Another sender puts one frame with a far-off counter on 0x281 during a measurement: the capture
+    leaves it out (and says so) instead of failing with nearly every sample "lost"."""
+    with bench(PLANTS / "rigid-motor.toml", tmp_path) as (drive, network, client):
+        session = TuningSession(network, client, TuneOptions(dry_run=True))
+
+        def strike() -> None:
+            deadline = time.monotonic() + 30
+            while not drive.firmware.exciting and time.monotonic() < deadline:
+                time.sleep(0.001)
+            time.sleep(0.05)
+            counter = (drive.firmware.status().tick + 8000) % 16384
+            # from the host's own bus handle: it receives its own frames, as from another sender
+            data = [counter & 0xFF, counter >> 8, *[0] * 6]
+            network.bus.send(can.Message(arbitration_id=0x281, data=data, is_extended_id=False))
+
+        thread = threading.Thread(target=strike, daemon=True)
+        thread.start()
+        report = session.run()
+        thread.join(5)
+    assert report["outcome"] == "dry_run"
+    stray = [m for m in report["messages"] if m.startswith("frames left out on the stream id 0x281")]
+    assert stray == [
+        "frames left out on the stream id 0x281: 1 (they did not continue the tick counter: another sender)"
+    ], report["messages"]
+
+
 # ---------------------------------------------------------------------------------------------- processes
-ENV = {**os.environ, "PYTHONUNBUFFERED": "1"}
-
-
-def _free_port() -> int:
-    with socket.socket() as s:
-        s.bind(("127.0.0.1", 0))
-        return s.getsockname()[1]
-
-
-@contextmanager
-def hub_and_drive(tmp_path: Path):
-    """A python-can-remote hub on 127.0.0.1 and `drive-emulator run` on it, as two processes;
-    yields the hub's URL. Both are stopped with SIGINT (then killed) at the end."""
-    port = _free_port()
-    url = f"ws://127.0.0.1:{port}/"
-    hub_cmd = ["-m", "can_remote", "-i", "virtual", "-c", f"hub{port}", "-H", "127.0.0.1", "-p", str(port)]
-    drive_cmd = ["-m", "drive_emulator", "run", "--interface", "remote", "--channel", url]
-    procs = []
-    try:
-        procs.append(
-            subprocess.Popen(
-                [sys.executable, *hub_cmd], stdout=subprocess.DEVNULL, stderr=subprocess.DEVNULL, env=ENV
-            )
-        )
-        time.sleep(1.5)
-        drive = subprocess.Popen(
-            [sys.executable, *drive_cmd, "--param-file", str(tmp_path / "p.json")],
-            stdout=subprocess.DEVNULL,
-            stderr=subprocess.PIPE,
-            text=True,
-            env=ENV,
-        )
-        procs.append(drive)
-        time.sleep(3.0)
-        assert drive.poll() is None, drive.stderr.read()
-        yield url
-    finally:
-        for proc in reversed(procs):
-            proc.send_signal(signal.SIGINT)
-            try:
-                proc.wait(10)
-            except subprocess.TimeoutExpired:
-                proc.kill()
-
-
 def test_host_killed_mid_session_leaves_the_original_parameters(tmp_path):
     """Three processes on a python-can-remote hub (127.0.0.1): the emulated drive, the tuner, and this
     test as an observer. The tuner is killed with SIGKILL during its measurement: the drive's watchdog
@@ -436,3 +488,75 @@ def test_params_commands(tmp_path, capsys):
     finally:
         drive.stop()
         drive_bus.shutdown()
+
+
+# ---------------------------------------------------------------------------------------------- full disks
+def test_a_full_disk_stops_the_session_log_not_the_host(tmp_path, monkeypatch):
+    """The session log's writes fail with ENOSPC after 3000 frames (mid-measurement): the host's
+    receive thread goes on, so the tuner itself rolls back (no watchdog fault), reads the drive's state
+    back and names the file and the reason."""
+    from can.io.canutils import CanutilsLogWriter
+
+    write = CanutilsLogWriter.on_message_received
+    written = [0]
+
+    def filling(self, msg):
+        written[0] += 1
+        if written[0] > 3000:
+            raise OSError(errno.ENOSPC, os.strerror(errno.ENOSPC))  # a file object's error: no file name
+        write(self, msg)
+
+    monkeypatch.setattr(CanutilsLogWriter, "on_message_received", filling)
+    error, firmware, original = _run_with(tmp_path, lambda *a: None)
+    text = str(error)
+    assert f"cannot write {tmp_path / 'report' / 'session.log'}: No space left on device" in text
+    assert "drive disabled, excitation off (read back)" in text
+    assert_restored(firmware, original)
+    assert firmware.status().faults == ()  # the tuner's rollback, not its watchdog
+
+
+def test_a_full_disk_after_the_commit_says_the_tuning_is_in_the_drive(tmp_path, monkeypatch):
+    """report.json hits a full disk after the commit (half of it fits): the message names the file and
+    the reason and says that the new tuning IS in the drive; report.json is never left truncated."""
+    write_text = Path.write_text
+
+    def full(self, data, *args, **kwargs):
+        if "report.json" in self.name:
+            write_text(self, data[: len(data) // 2], *args, **kwargs)  # what fitted
+            raise OSError(errno.ENOSPC, os.strerror(errno.ENOSPC))
+        return write_text(self, data, *args, **kwargs)
+
+    monkeypatch.setattr(Path, "write_text", full)
+    folder = tmp_path / "report"
+    with bench(PLANTS / "rigid-motor.toml", tmp_path) as (drive, network, client):
+        session = TuningSession(network, client, TuneOptions(), report_dir=folder)
+        with pytest.raises(TuningError) as error:
+            session.run()
+        firmware = drive.firmware
+    text = str(error.value)
+    assert f"cannot write {folder / 'report.json'}: No space left on device" in text
+    assert "the new tuning IS in the drive: committed" in text
+    assert session.report["outcome"] == "tuned"
+    assert firmware.get("velocity_loop.Kp") == pytest.approx(session.report["result"]["Kp"], rel=1e-6)
+    assert firmware.status().state == "disabled"
+    assert not (folder / "report.json").exists()  # no truncated file, nor a temporary one
+    assert [p.name for p in folder.iterdir() if p.name.startswith(".")] == []
+
+
+def test_save_that_the_drive_refuses_names_the_drives_reason(tmp_path, monkeypatch):
+    """--save with the drive's parameter store failing (its disk full): the message gives the drive's
+    reason (0x2130 sub 4) and says the new tuning is in the drive but not stored."""
+    from drive_emulator.node import DriveNode
+
+    def full(self):
+        raise OSError(errno.ENOSPC, os.strerror(errno.ENOSPC), str(self.param_file))
+
+    monkeypatch.setattr(DriveNode, "save_parameters", full)
+    with bench(PLANTS / "rigid-motor.toml", tmp_path) as (drive, network, client):
+        with pytest.raises(TuningError) as error:
+            TuningSession(network, client, TuneOptions(save=True)).run()
+        firmware = drive.firmware
+    text = str(error.value)
+    assert "the drive refused storing the parameters (0x1010)" in text and "No space left on device" in text
+    assert "the new tuning IS in the drive: committed (not stored" in text
+    assert firmware.status().state == "disabled"

@@ -1,8 +1,8 @@
 """``servo-tune``: the commissioning tool's command line.
 
 Sub-commands: ``tune`` (the whole auto-tuning session), ``measure`` (open and closed loop only),
-``params get|set|dump|load|save|restore``, ``demo`` (the embedded default: emulator and tuner in one
-process on the virtual bus).
+``reset`` (show and clear the drive's latched faults), ``params get|set|dump|load|save|restore|state``,
+``demo`` (the embedded default: emulator and tuner in one process on the virtual bus).
 """
 
 from __future__ import annotations
@@ -10,6 +10,7 @@ from __future__ import annotations
 import argparse
 import contextlib
 import json
+import math
 import sys
 import tempfile
 import uuid
@@ -22,9 +23,9 @@ import numpy as np
 from rich.console import Console
 from rich.progress import BarColumn, Progress, TextColumn, TimeElapsedColumn
 
-from .client import HOST_NODE_ID, DriveClient, DriveError
+from .client import DriveClient, DriveError, check_node_id
 from .procedure import STRATEGIES
-from .session import TuneOptions, TuningError, TuningSession
+from .session import TuneOptions, TuningError, TuningSession, fault_text
 
 ROOT = Path(__file__).resolve().parent.parent
 DEFAULT_PLANT = ROOT / "plants" / "montech-belt.toml"
@@ -72,13 +73,20 @@ def _options(args: argparse.Namespace, plant_name: str | None = None) -> TuneOpt
         plant_name=plant_name,
         measure_only=getattr(args, "measure_only", False),
         strategy=getattr(args, "strategy", "paper"),
+        clear_faults=getattr(args, "clear_faults", False),
+        watchdog_ms=round(args.watchdog_ms),
     )
 
 
 def run_session(
-    network: canopen.Network, node_id: int, options: TuneOptions, report_dir: Path | None
+    network: canopen.Network,
+    node_id: int,
+    options: TuneOptions,
+    report_dir: Path | None,
+    host_node_id: int | None = None,
 ) -> dict:
-    client = DriveClient(network, node_id, host_node_id=HOST_NODE_ID)
+    """A tuning session against `node_id`; the host's id is `host_node_id` or chosen free on the bus."""
+    client = DriveClient(network, node_id, host_node_id=host_node_id)
     try:
         with Progress(
             TextColumn("{task.description:<10}"), BarColumn(), TimeElapsedColumn(), console=console
@@ -108,9 +116,44 @@ def _print_result(report: dict, as_json: bool) -> None:
 def cmd_tune(args: argparse.Namespace) -> int:
     report_dir = Path(args.report) if args.report else None
     with open_network(args.interface, args.channel, args.bitrate) as network:
-        report = run_session(network, args.node_id, _options(args), report_dir)
+        report = run_session(network, args.node_id, _options(args), report_dir, args.host_id)
     _print_result(report, args.json)
     return 0
+
+
+def cmd_reset(args: argparse.Namespace) -> int:
+    """Show the drive's latched faults, clear them (CiA 402 fault reset) and say whether they cleared;
+    the drive is left disabled. A drive in another host's session is not touched."""
+    with open_network(args.interface, args.channel, args.bitrate) as network:
+        client = DriveClient(network, args.node_id)
+        try:
+            client.wait_for_node(2.0)
+            try:
+                client.check_no_session()
+            except DriveError as error:
+                raise DriveError(f"{error}; nothing was changed") from None
+            print(_state_text(client))
+            after = client.clear_faults()
+            if after.state == "fault" or after.faults:
+                print(
+                    f"node {args.node_id}: the faults did not clear: {fault_text(after, client.error_code())}"
+                )
+                return 1
+            print(f"node {args.node_id}: no fault latched; state {after.state}")
+        finally:
+            client.close()
+    return 0
+
+
+def _state_text(client: DriveClient) -> str:
+    """``node N: state S; faults: ...; commissioning session: ...`` as the drive reports it."""
+    status = client.status()
+    owner = client.session_owner() if client.session_open() else 0
+    session = f"open (host 0x{owner:02X})" if owner else "open" if owner is None else "closed"
+    return (
+        f"node {client.node_id}: state {status.state}; faults: {fault_text(status, client.error_code())}; "
+        f"commissioning session: {session}"
+    )
 
 
 def cmd_params(args: argparse.Namespace) -> int:
@@ -118,7 +161,9 @@ def cmd_params(args: argparse.Namespace) -> int:
         client = DriveClient(network, args.node_id)
         try:
             client.wait_for_node(2.0)
-            if args.action == "get":
+            if args.action == "state":
+                print(_state_text(client))
+            elif args.action == "get":
                 for name in args.names or client.writable_names():
                     print(f"{name} = {client.get(name)}")
             elif args.action == "set":
@@ -178,7 +223,7 @@ def cmd_demo(args: argparse.Namespace) -> int:
                 f"({'real time' if args.realtime else 'free-running'})"
             )
             with open_network("virtual", channel) as network:
-                report = run_session(network, 1, _options(args, plant.name), report_dir)
+                report = run_session(network, 1, _options(args, plant.name), report_dir, args.host_id)
         finally:
             drive.stop()
             drive_bus.shutdown()
@@ -191,117 +236,191 @@ def cmd_demo(args: argparse.Namespace) -> int:
 def analyse_frames(
     frames, node_id: int | None, peaking_db: float, extra: dict, strategy: str = "paper"
 ) -> list[dict]:
-    """Replay every session of `node_id` (or of every node) found in `frames`."""
-    from .replay import ObjectNames, ReplayError, find_nodes, replay_session, split_sessions
+    """Replay every session of `node_id` (or of every node) found in `frames` (a whole log in memory);
+    raises ``ReplayError`` when a session cannot be replayed as it ran, or none holds a tuning."""
+    from .replay import LogReplay, ReplayError
 
-    nodes = [node_id] if node_id else find_nodes(frames)
-    if not nodes:
-        raise ReplayError("no node answered an SDO request in the log: it holds no measurement")
-    names = ObjectNames()
-    own = {0x000, 0x77F}
-    for node in nodes:
-        own |= {
-            0x080 + node,
-            0x180 + node,
-            0x280 + node,
-            0x380 + node,
-            0x480 + node,
-            0x200 + node,
-            0x580 + node,
-            0x600 + node,
-            0x700 + node,
-        }
-    foreign = int((~frames.valid).sum() + (~np.isin(frames.arbitration_id[frames.valid], list(own))).sum())
-    reports = []
-    for node in nodes:
-        for session in split_sessions(frames, node, names):
-            try:
-                report = replay_session(session, peaking_db, strategy=strategy)
-            except ReplayError as error:
-                console.print(f"node {node}: {error}")
-                continue
-            report["replay"].update(extra, foreign_frames=foreign)
-            reports.append(report)
+    replay = LogReplay(node_id)
+    refused: list[str] = []
+    reports = list(_replayed([frames], replay, peaking_db, strategy, extra, refused))
+    if refused:
+        raise ReplayError("; ".join(refused))
     if not reports:
-        raise ReplayError("the log holds no complete measurement of a tuning session")
+        raise ReplayError(_nothing_replayed(replay))
     return reports
 
 
-def _show_reports(reports: list[dict], report_dir: Path | None, as_json: bool) -> None:
+def _nothing_replayed(replay) -> str:
+    if not replay.trackers:
+        return "no node answered an SDO request in the log: it holds no measurement"
+    broken = [
+        f"node {node}: {t.decoder.n_problems} SDO frames out of order or missing"
+        for node, t in sorted(replay.trackers.items())
+        if t.decoder.n_problems
+    ]
+    return "the log holds no complete measurement of a tuning session" + (
+        f" ({'; '.join(broken)})" if broken else ""
+    )
+
+
+def _replayed(chunks, replay, peaking_db: float, strategy: str, extra, refused: list[str]):
+    """The reports of the sessions in `chunks` (``replay.Frames``, in log order), each as soon as its
+    session ends, with `extra` (a dict, or a function giving one then) and the frames counted so far in
+    their ``replay`` section; why a session cannot be replayed is printed and added to `refused` (a
+    session that holds no tuning is only noted)."""
+    from .replay import NotATuningSession, replay_sessions
+
+    def sessions():
+        for chunk in chunks:
+            yield from replay.feed(chunk)
+        yield from replay.finish()
+
+    for _, report, error in replay_sessions(sessions(), peaking_db, strategy):
+        if isinstance(error, NotATuningSession):
+            console.print(f"{error} (skipped)")
+        elif error is not None:
+            console.print(f"replay refused: {error}")
+            refused.append(str(error))
+        else:
+            report["replay"].update(
+                extra() if callable(extra) else extra,
+                frames=replay.frames,
+                foreign_frames=replay.foreign_frames,
+            )
+            yield report
+
+
+def _show_reports(reports, report_dir: Path | None, as_json: bool) -> list[str]:
+    """Show and write each report as it comes; returns their outcomes. One report goes to `report_dir`
+    itself, several to ``report_dir/node<id>-<k>`` (one report is held back until the next shows which)."""
     from .report import write_report
 
-    for k, report in enumerate(reports):
+    outcomes: list[str] = []
+    held: dict | None = None
+
+    def show(report: dict, folder: Path | None) -> None:
         for entry in report["replay"]["measurements"]:
             if entry["lost"]:
                 console.print(
-                    f"node {report['node_id']}: measurement at tick {entry['start_tick']}: "
+                    f"node {report['node_id']}: measurement on line {entry['line']}: "
                     f"{entry['lost']} samples lost ({100 * entry['lost_share']:.2f} %)"
                 )
-        if report_dir is not None:
-            folder = report_dir if len(reports) == 1 else report_dir / f"node{report['node_id']}-{k + 1}"
+        if folder is not None:
             write_report(report, folder)
             console.print(f"report: {folder / 'report.html'}")
         report.setdefault("timing", {"wall_s": 0.0, "drive_time_s": 0.0})
         _print_result(report, as_json)
+        outcomes.append(report["outcome"])
+
+    def folder_of(report: dict) -> Path | None:
+        return None if report_dir is None else report_dir / f"node{report['node_id']}-{len(outcomes) + 1}"
+
+    for report in reports:
+        if held is not None:
+            show(held, folder_of(held))
+        held = report
+        if outcomes:  # several: each in its own folder
+            show(held, folder_of(held))
+            held = None
+    if held is not None:
+        show(held, report_dir if not outcomes else folder_of(held))
+    return outcomes
+
+
+def _exit_status(outcomes: list[str], refused: list[str], replay) -> int:
+    """0 when every session replayed as it ran; a rolled-back session 3 (as the live session's
+    ``tuning failed``); a refused one, or none, ``ReplayError`` (2)."""
+    from .replay import ReplayError
+
+    if refused:
+        raise ReplayError(f"{len(refused)} session(s) cannot be replayed as they ran (see above)")
+    if not outcomes:
+        raise ReplayError(_nothing_replayed(replay))
+    return 3 if "rolled_back" in outcomes else 0
 
 
 def cmd_replay(args: argparse.Namespace) -> int:
-    from .logfile import read_log
-    from .replay import Frames
+    from .logfile import iter_log
+    from .replay import Frames, LogReplay
 
-    log = read_log(args.log)
-    for problem in log.problems[:10]:
-        console.print(f"{args.log}:{problem.line}: skipped: {problem.reason}")
-    if len(log.problems) > 10:
-        console.print(f"{args.log}: {len(log.problems)} broken lines skipped in all")
-    if log.dropcounts:
-        dropped = sum(d.count for d in log.dropcounts)
-        console.print(f"{args.log}: the capture reports {dropped} dropped frames (DROPCOUNT)")
+    log = iter_log(args.log)
     if args.play:
         if not args.interface or not args.channel:
             raise ValueError("replay --play needs --interface and --channel")
-        return play(log, args.interface, args.channel, args.speed)
-    extra = {
-        "log": str(args.log),
-        "frames": len(log),
-        "broken_lines": len(log.problems),
-        "dropcount": sum(d.count for d in log.dropcounts),
-    }
-    reports = analyse_frames(Frames.from_log(log), args.node_id, args.peaking_db, extra, args.strategy)
-    _show_reports(reports, Path(args.report) if args.report else None, args.json)
-    return 0
+        code = play(log, args.interface, args.channel, args.speed)
+        _show_log_problems(args.log, log, final=True)
+        return code
+    replay = LogReplay(args.node_id)
+
+    def chunks():
+        for chunk in log:
+            _show_log_problems(args.log, log, final=False)
+            yield Frames.from_log(chunk)
+        _show_log_problems(args.log, log, final=True)
+
+    refused: list[str] = []
+
+    def extra() -> dict:
+        return {"log": str(args.log), "broken_lines": log.n_problems, "dropcount": log.dropped}
+
+    reports = _replayed(chunks(), replay, args.peaking_db, args.strategy, extra, refused)
+    outcomes = _show_reports(reports, Path(args.report) if args.report else None, args.json)
+    return _exit_status(outcomes, refused, replay)
+
+
+def _show_log_problems(path, log, final: bool) -> None:
+    """The first 10 broken lines as they are found; at the end the totals."""
+    new = log.new_problems()
+    for k, problem in enumerate(new, start=len(log.problems) - len(new)):
+        if k < 10:
+            console.print(f"{path}:{problem.line}: skipped: {problem.reason}")
+    if final:
+        if log.n_problems > 10:
+            console.print(f"{path}: {log.n_problems} broken lines skipped in all")
+        if log.dropcounts:
+            console.print(f"{path}: the capture reports {log.dropped} dropped frames (DROPCOUNT)")
 
 
 def play(log, interface: str, channel: str, speed: float) -> int:
-    """Send the logged frames onto a bus with their original timing, scaled by `speed`."""
+    """Send the logged frames (a ``CanLog``, or a ``LogStream`` of chunks) onto a bus with their
+    original timing, scaled by `speed`."""
     import time
+
+    from .logfile import CanLog
 
     if not speed > 0:
         raise ValueError(f"--speed must be > 0 (got {speed:g})")
+    chunks = [log] if isinstance(log, CanLog) else log
     bus = can.Bus(interface=interface, channel=channel)
     sent = 0
     try:
         start_wall, start_log = time.perf_counter(), None
-        for message in log.messages():
-            if np.isfinite(message.timestamp):
-                start_log = message.timestamp if start_log is None else start_log
-                due = start_wall + (message.timestamp - start_log) / speed
-                delay = due - time.perf_counter()
-                if delay > 0:
-                    time.sleep(delay)
-            bus.send(message)
-            sent += 1
+        for chunk in chunks:
+            for message in chunk.messages():
+                if np.isfinite(message.timestamp):
+                    start_log = message.timestamp if start_log is None else start_log
+                    due = start_wall + (message.timestamp - start_log) / speed
+                    delay = due - time.perf_counter()
+                    if delay > 0:
+                        time.sleep(delay)
+                bus.send(message)
+                sent += 1
     finally:
         bus.shutdown()
     console.print(f"played {sent} frames onto {interface}:{channel} at {speed:g}x")
     return 0
 
 
+LISTEN_BATCH_S = 0.05  # listen hands what it received to the analysis this often
+
+
 def cmd_listen(args: argparse.Namespace) -> int:
-    """Passive: record the bus (sending nothing) until a session ends or Ctrl-C, then analyse."""
+    """Passive: analyse the bus (sending nothing) until a session ends or Ctrl-C. Frames are analysed
+    as they arrive and not kept (memory: the open session's measurements)."""
+    import threading
     import time
 
-    from .replay import Frames
+    from .replay import Frames, LogReplay
 
     try:
         bus = can.Bus(interface=args.interface, channel=args.channel, receive_own_messages=False)
@@ -309,12 +428,14 @@ def cmd_listen(args: argparse.Namespace) -> int:
         raise DriveError(
             f"cannot open CAN interface {args.interface!r} channel {args.channel!r}: {error}"
         ) from None
-    recorded: list[can.Message] = []
+    lock = threading.Lock()
+    received: list[can.Message] = []
     ended = [0.0]
     nodes = {args.node_id} if args.node_id else set(range(1, 128))
 
     def on_message(message: can.Message) -> None:
-        recorded.append(message)
+        with lock:
+            received.append(message)
         data = message.data
         # a commissioning-session commit or abort: 0x2100 sub 1 = 2 or 3, written to a node we watch
         if (
@@ -327,41 +448,109 @@ def cmd_listen(args: argparse.Namespace) -> int:
         ):
             ended[0] = time.monotonic()
 
-    notifier = can.Notifier(bus, [on_message])
-    console.print(f"listening on {args.interface}:{args.channel} (nothing is sent); Ctrl-C to stop")
-    try:
+    def taken() -> list[can.Message]:
+        nonlocal received
+        with lock:
+            batch, received = received, []
+        return batch
+
+    def chunks():
+        notifier = can.Notifier(bus, [on_message])
+        console.print(f"listening on {args.interface}:{args.channel} (nothing is sent); Ctrl-C to stop")
         deadline = time.monotonic() + args.duration if args.duration else None
-        while not (ended[0] and time.monotonic() - ended[0] > 0.5):
-            if deadline is not None and time.monotonic() > deadline:
-                break
-            time.sleep(0.05)
-    except KeyboardInterrupt:
-        pass
-    finally:
-        notifier.stop()
-        bus.shutdown()
-    console.print(f"recorded {len(recorded)} frames")
-    reports = analyse_frames(
-        Frames.from_messages(recorded),
-        args.node_id,
-        args.peaking_db,
-        {"frames": len(recorded)},
-        args.strategy,
-    )
-    _show_reports(reports, Path(args.report) if args.report else None, args.json)
-    return 0
+        try:
+            while not (ended[0] and time.monotonic() - ended[0] > 0.5):
+                if deadline is not None and time.monotonic() > deadline:
+                    break
+                time.sleep(LISTEN_BATCH_S)
+                batch = taken()
+                if batch:
+                    yield Frames.from_messages(batch)
+        except KeyboardInterrupt:
+            pass
+        finally:
+            notifier.stop()
+            bus.shutdown()
+        batch = taken()
+        if batch:
+            yield Frames.from_messages(batch)
+        console.print(f"received {replay.frames} frames")
+
+    replay = LogReplay(args.node_id)
+    refused: list[str] = []
+    reports = _replayed(chunks(), replay, args.peaking_db, args.strategy, {}, refused)
+    outcomes = _show_reports(reports, Path(args.report) if args.report else None, args.json)
+    return _exit_status(outcomes, refused, replay)
+
+
+def node_id_argument(text: str) -> int:
+    """A CANopen node id for argparse: an integer 1..127 (decimal or 0x hex)."""
+    try:
+        value = int(text, 0)
+    except ValueError:
+        raise argparse.ArgumentTypeError(f"expected an integer 1..127 (got {text!r})") from None
+    try:
+        return check_node_id(value)
+    except ValueError as error:
+        raise argparse.ArgumentTypeError(str(error)) from None
+
+
+def bounded(low: float, high: float, unit: str = "", low_open: bool = False):
+    """An argparse type: a finite number in [low, high] (or (low, high] with `low_open`)."""
+    interval = f"{'(' if low_open else '['}{low:g}, {high:g}]" + (f" {unit}" if unit else "")
+
+    def parse(text: str) -> float:
+        try:
+            value = float(text)
+        except ValueError:
+            value = math.nan
+        inside = (low < value if low_open else low <= value) and value <= high  # False for nan
+        if not inside:
+            raise argparse.ArgumentTypeError(f"must be a number in {interval} (got {text!r})")
+        return value
+
+    return parse
+
+
+PEAKING_DB = bounded(0.0, 10.0, "dB", low_open=True)
 
 
 def _bus_arguments(parser: argparse.ArgumentParser) -> None:
     parser.add_argument("--interface", default="socketcan", help="python-can interface (default socketcan)")
     parser.add_argument("--channel", default="vcan0", help="python-can channel (default vcan0)")
-    parser.add_argument("--bitrate", type=float, default=1e6, help="bit rate, bit/s")
-    parser.add_argument("--node-id", type=int, default=1, help="the drive's node id")
+    parser.add_argument(
+        "--bitrate", type=bounded(1e4, 1e6, "bit/s"), default=1e6, help="bit rate, bit/s (10 k..1 M)"
+    )
+    parser.add_argument("--node-id", type=node_id_argument, default=1, help="the drive's node id (1..127)")
+
+
+def _host_argument(parser: argparse.ArgumentParser) -> None:
+    parser.add_argument(
+        "--host-id",
+        type=node_id_argument,
+        help="this tuner's node id (1..127, not the drive's): its heartbeat is what the drive's watchdog "
+        "watches (default: a free id in 0x40..0x7F, chosen by listening to the bus)",
+    )
 
 
 def _tune_arguments(parser: argparse.ArgumentParser) -> None:
-    parser.add_argument("--peaking-db", type=float, default=1.0, help="target max |T|, dB (default 1.0)")
-    parser.add_argument("--velocity-offset", type=float, default=0.0, help="velocity while measuring, rad/s")
+    parser.add_argument(
+        "--peaking-db", type=PEAKING_DB, default=1.0, help="target max |T|, dB, in (0, 10] (default 1.0)"
+    )
+    parser.add_argument(
+        "--velocity-offset",
+        type=bounded(-2000.0, 2000.0, "rad/s"),
+        default=0.0,
+        help="velocity while measuring, rad/s (-2000..2000)",
+    )
+    _host_argument(parser)
+    parser.add_argument(
+        "--watchdog-ms",
+        type=bounded(100.0, 60000.0, "ms"),
+        default=1000.0,
+        help="the drive disables and restores when this tuner's heartbeat is silent this long, ms "
+        "(100..60000, default 1000; longer on a slow or emulated host)",
+    )
     parser.add_argument(
         "--report", help="report folder (report.json, report.html, plots, samples, session.log)"
     )
@@ -387,6 +576,11 @@ def build_parser() -> argparse.ArgumentParser:
     _tune_arguments(tune)
     tune.add_argument("--save", action="store_true", help="store the result in the drive (0x1010)")
     tune.add_argument("--dry-run", action="store_true", help="measure and compute, write nothing")
+    tune.add_argument(
+        "--clear-faults",
+        action="store_true",
+        help="clear the drive's latched faults (CiA 402 fault reset) before tuning",
+    )
     tune.set_defaults(func=cmd_tune)
 
     measure = sub.add_parser(
@@ -395,10 +589,23 @@ def build_parser() -> argparse.ArgumentParser:
     )
     _bus_arguments(measure)
     _tune_arguments(measure)
+    measure.add_argument(
+        "--clear-faults",
+        action="store_true",
+        help="clear the drive's latched faults (CiA 402 fault reset) before measuring",
+    )
     measure.set_defaults(func=cmd_tune, measure_only=True, save=False)
 
-    params = sub.add_parser("params", help="read, write, dump, load, save or restore parameters")
-    params.add_argument("action", choices=["get", "set", "dump", "load", "save", "restore"])
+    reset = sub.add_parser(
+        "reset", help="show the drive's latched faults and clear them (CiA 402 fault reset; left disabled)"
+    )
+    _bus_arguments(reset)
+    reset.set_defaults(func=cmd_reset)
+
+    params = sub.add_parser(
+        "params", help="read, write, dump, load, save or restore parameters, or show the drive's state"
+    )
+    params.add_argument("action", choices=["get", "set", "dump", "load", "save", "restore", "state"])
     params.add_argument("names", nargs="*", help="get: NAME ...; set: NAME=VALUE ...")
     params.add_argument("--file", help="dump / load: the parameter file (JSON)")
     _bus_arguments(params)
@@ -406,24 +613,42 @@ def build_parser() -> argparse.ArgumentParser:
 
     replay = sub.add_parser("replay", help="re-analyse a captured log offline, or play it onto a bus")
     replay.add_argument("log", help="candump (-L, -l, default with or without -t), asc, blf, trc, csv, mf4")
-    replay.add_argument("--node-id", type=int, help="the drive's node id (default: every node in the log)")
-    replay.add_argument("--peaking-db", type=float, default=1.0, help="the target of the recorded session")
+    replay.add_argument(
+        "--node-id", type=node_id_argument, help="the drive's node id (default: every node in the log)"
+    )
+    replay.add_argument(
+        "--peaking-db",
+        type=PEAKING_DB,
+        default=1.0,
+        help="the target of the recorded session, dB, in (0, 10]",
+    )
     replay.add_argument("--report", help="report folder")
     _strategy_argument(replay, "the strategy of the recorded session")
     replay.add_argument("--json", action="store_true", help="print report.json to stdout")
     replay.add_argument("--play", action="store_true", help="send the frames onto --interface/--channel")
     replay.add_argument("--interface", help="python-can interface (with --play)")
     replay.add_argument("--channel", help="python-can channel (with --play)")
-    replay.add_argument("--speed", type=float, default=1.0, help="playback speed factor (with --play)")
+    replay.add_argument(
+        "--speed",
+        type=bounded(0.0, 1000.0, low_open=True),
+        default=1.0,
+        help="playback speed factor, in (0, 1000] (with --play)",
+    )
     replay.set_defaults(func=cmd_replay)
 
     listen = sub.add_parser("listen", help="analyse the measurements seen on a bus, sending nothing")
     listen.add_argument("--interface", default="socketcan")
     listen.add_argument("--channel", default="vcan0")
-    listen.add_argument("--node-id", type=int, help="the drive's node id (default: every node seen)")
-    listen.add_argument("--peaking-db", type=float, default=1.0)
+    listen.add_argument(
+        "--node-id", type=node_id_argument, help="the drive's node id (default: every node seen)"
+    )
+    listen.add_argument("--peaking-db", type=PEAKING_DB, default=1.0, help="dB, in (0, 10]")
     _strategy_argument(listen, "the strategy of the sessions heard")
-    listen.add_argument("--duration", type=float, help="stop after this many seconds (default: session end)")
+    listen.add_argument(
+        "--duration",
+        type=bounded(0.0, 1e6, "s", low_open=True),
+        help="stop after this many seconds (default: session end)",
+    )
     listen.add_argument("--report", help="report folder")
     listen.add_argument("--json", action="store_true")
     listen.set_defaults(func=cmd_listen)
@@ -437,7 +662,10 @@ def build_parser() -> argparse.ArgumentParser:
 
 
 def main(argv: Sequence[str] | None = None) -> int:
-    args = build_parser().parse_args(argv)
+    parser = build_parser()
+    args = parser.parse_args(argv)
+    if getattr(args, "host_id", None) is not None and args.host_id == getattr(args, "node_id", 1):
+        parser.error(f"--host-id must differ from the drive's node id ({args.host_id})")
     if getattr(args, "action", None) in ("dump", "load") and not args.file:
         console.print(f"servo-tune: error: params {args.action} needs --file")
         return 2

@@ -10,7 +10,10 @@ of the load.
 from __future__ import annotations
 
 import contextlib
+import queue
+import random
 import re
+import struct
 import threading
 import time
 from collections.abc import Mapping
@@ -20,6 +23,18 @@ from pathlib import Path
 import can
 import canopen
 from canopen.objectdictionary import ODRecord
+from canopen.sdo import SdoClient
+from canopen.sdo.constants import (
+    REQUEST_DOWNLOAD,
+    REQUEST_SEGMENT_DOWNLOAD,
+    REQUEST_SEGMENT_UPLOAD,
+    REQUEST_UPLOAD,
+    RESPONSE_ABORTED,
+    RESPONSE_DOWNLOAD,
+    RESPONSE_SEGMENT_DOWNLOAD,
+    RESPONSE_SEGMENT_UPLOAD,
+    RESPONSE_UPLOAD,
+)
 
 from drive_emulator.object_dictionary import velocity_from_bus, velocity_to_bus
 
@@ -28,7 +43,8 @@ from .fit import MotorData
 DEFAULT_EDS = Path(__file__).resolve().parent.parent / "dbc" / "servostar-emu.eds"
 CIA402_SERVO_DEVICE_TYPE = 0x00020192
 PARAMETER_INDICES = range(0x2000, 0x2100)  # the parameter table's records
-HOST_NODE_ID = 0x7F
+HOST_ID_RANGE = range(0x40, 0x80)  # where a tuner picks its own node id when none is given
+HOST_ID_LISTEN_S = 0.3  # how long the tuner listens for the heartbeats of the nodes on the bus
 SDO_RESPONSE_TIMEOUT_S = 1.0  # canopen's default is 0.3 s
 SIGNATURE_SAVE = 0x65766173
 SIGNATURE_LOAD = 0x64616F6C
@@ -39,6 +55,101 @@ FAULT_BITS = {1: "overspeed", 2: "current_clamp_time", 4: "bad_plant_state", 8: 
 
 class DriveError(RuntimeError):
     """The drive refused something or is in a state the host cannot work with."""
+
+
+def check_node_id(node_id: int, what: str = "node id") -> int:
+    """A CANopen node id, 1..127."""
+    if not 1 <= node_id <= 127:
+        raise ValueError(f"{what} must be 1..127 (got {node_id})")
+    return node_id
+
+
+# the answer each request of an expedited or segmented transfer expects (command specifier, bits 7..5)
+_ANSWER_TO = {
+    REQUEST_DOWNLOAD: RESPONSE_DOWNLOAD,
+    REQUEST_UPLOAD: RESPONSE_UPLOAD,
+    REQUEST_SEGMENT_DOWNLOAD: RESPONSE_SEGMENT_DOWNLOAD,
+    REQUEST_SEGMENT_UPLOAD: RESPONSE_SEGMENT_UPLOAD,
+}
+
+
+class MatchingSdoClient(SdoClient):
+    """canopen's SDO client that takes only the answer to its own request.
+
+    Every client of a node shares the node's one SDO channel (0x600 + id / 0x580 + id): another tool
+    talking to the same drive -- a second tuner reading whether a session is open, an observer -- gets
+    its answers there too, and canopen takes the first frame on the channel as the answer. This client
+    skips frames that cannot be the answer: another command specifier, or an initiate answer or abort
+    that names another object than the transfer's. So a second tuner's reads (and the abort of its
+    refused write) neither fail nor mislead the session that holds the drive.
+    """
+
+    def __init__(self, rx_cobid: int, tx_cobid: int, od) -> None:
+        super().__init__(rx_cobid, tx_cobid, od)
+        self._expected: tuple[int, bytes] | None = None  # answer's command specifier, transfer's object
+
+    def request_response(self, sdo_request):
+        command = sdo_request[0] & 0xE0
+        if command in (REQUEST_DOWNLOAD, REQUEST_UPLOAD):
+            self._expected = (_ANSWER_TO[command], bytes(sdo_request[1:4]))
+        elif command in _ANSWER_TO and self._expected is not None:
+            self._expected = (_ANSWER_TO[command], self._expected[1])
+        else:
+            self._expected = None  # block transfers and aborts: canopen's own handling
+        return super().request_response(sdo_request)
+
+    def read_response(self):
+        if self._expected is None:
+            return super().read_response()
+        answer, multiplexer = self._expected
+        deadline = time.monotonic() + self.RESPONSE_TIMEOUT
+        while True:
+            try:
+                response = self.responses.get(block=True, timeout=max(0.0, deadline - time.monotonic()))
+            except queue.Empty:
+                raise canopen.SdoCommunicationError("No SDO response received") from None
+            command, names_ours = response[0] & 0xE0, response[1:4] == multiplexer
+            if command == RESPONSE_ABORTED and names_ours:
+                (abort_code,) = struct.unpack_from("<L", response, 4)
+                raise canopen.SdoAbortedError(abort_code)
+            segment = answer in (RESPONSE_SEGMENT_UPLOAD, RESPONSE_SEGMENT_DOWNLOAD)  # names no object
+            if command == answer and (segment or names_ours):
+                return response
+            # another client's answer on the shared channel: wait on for ours
+
+
+class _HeartbeatIds(can.Listener):
+    """The node ids whose heartbeat (11-bit 0x701..0x77F, 1 byte) is heard."""
+
+    def __init__(self) -> None:
+        self.ids: set[int] = set()
+
+    def on_message_received(self, msg: can.Message) -> None:
+        if not msg.is_extended_id and 0x701 <= msg.arbitration_id <= 0x77F and len(msg.data) == 1:
+            self.ids.add(msg.arbitration_id - 0x700)
+
+
+def choose_host_id(
+    network: canopen.Network, target_node_id: int, listen_s: float = HOST_ID_LISTEN_S, rng=random
+) -> int:
+    """A free node id for this tuner: one of ``HOST_ID_RANGE`` at random that no node heard on the bus
+    within `listen_s` uses (another tuner's heartbeat included) and that is not the target node.
+
+    Random, so that two tuners started together rarely pick the same id even when neither heard the
+    other yet."""
+    heard = _HeartbeatIds()
+    network.notifier.add_listener(heard)
+    try:
+        time.sleep(listen_s)
+    finally:
+        network.notifier.remove_listener(heard)
+    free = [n for n in HOST_ID_RANGE if n not in heard.ids and n != target_node_id]
+    if not free:
+        raise DriveError(
+            f"no free host node id in 0x{HOST_ID_RANGE[0]:02X}..0x{HOST_ID_RANGE[-1]:02X}: "
+            "every one sends a heartbeat; give one with --host-id"
+        )
+    return rng.choice(free)
 
 
 @dataclass(frozen=True)
@@ -58,8 +169,10 @@ class DriveClient:
         Connected network.
     node_id : int
     eds : path of the EDS
-    host_node_id : int
-        The host's own node id: its heartbeat is what the drive's watchdog (0x1016) watches.
+    host_node_id : int, optional
+        The host's own node id: its heartbeat is what the drive's watchdog (0x1016) watches. None:
+        chosen by ``choose_host_id`` when the watchdog is armed (a client that only reads and writes
+        parameters needs none).
     """
 
     def __init__(
@@ -67,14 +180,21 @@ class DriveClient:
         network: canopen.Network,
         node_id: int,
         eds: str | Path = DEFAULT_EDS,
-        host_node_id: int = HOST_NODE_ID,
+        host_node_id: int | None = None,
     ) -> None:
+        check_node_id(node_id)
+        if host_node_id is not None:
+            check_node_id(host_node_id, "the host id")
+            if host_node_id == node_id:
+                raise ValueError(f"the host id must differ from the drive's node id ({node_id})")
         self.network = network
         self.node_id = node_id
         self.host_node_id = host_node_id
         self.node = canopen.BaseNode402(node_id, str(eds))
+        sdo = MatchingSdoClient(0x600 + node_id, 0x580 + node_id, self.node.object_dictionary)
+        self.node.sdo, self.node.sdo_channels = sdo, [sdo]
         # a busy bus (the 4 kHz stream) can queue an SDO answer behind many frames on a slow host
-        self.node.sdo.RESPONSE_TIMEOUT = SDO_RESPONSE_TIMEOUT_S
+        sdo.RESPONSE_TIMEOUT = SDO_RESPONSE_TIMEOUT_S
         network.add_node(self.node)
         self._heartbeat_task = None
         self._seen = threading.Event()
@@ -126,13 +246,15 @@ class DriveClient:
         the host go silent.
         """
         self.stop_heartbeat()
+        host_id = self.ensure_host_id()
         stop = threading.Event()
 
         def beat() -> None:
             while True:  # the first beat at once: the drive's watchdog starts with it
-                # a full queue or a closing bus: the next beat tries again
-                with contextlib.suppress(can.CanError, RuntimeError):
-                    self.network.send_message(0x700 + self.host_node_id, [5])
+                # a full queue, a closing bus, any failure of one send: the next beat tries again (this
+                # thread ends only with the host, or the drive's watchdog would act on a live host)
+                with contextlib.suppress(Exception):
+                    self.network.send_message(0x700 + host_id, [5])
                 if stop.wait(period_s):
                     return
 
@@ -147,12 +269,27 @@ class DriveClient:
             thread.join(1.0)
             self._heartbeat_task = None
 
+    def ensure_host_id(self) -> int:
+        """The host's node id; chosen now (``choose_host_id``) if none was given."""
+        if self.host_node_id is None:
+            self.host_node_id = choose_host_id(self.network, self.node_id)
+        return self.host_node_id
+
     def arm_watchdog(self, timeout_ms: int) -> None:
         """Make the drive watch the host's heartbeat (0x1016): silence for `timeout_ms` disables it."""
-        self.node.sdo[0x1016][1].raw = (self.host_node_id << 16) | int(timeout_ms)
+        host_id = self.ensure_host_id()
+        value = (host_id << 16) | int(timeout_ms)
+        self._write_refusable(0x1016, 1, value, f"arming the watchdog (0x1016) on host 0x{host_id:02X}")
 
     def disarm_watchdog(self) -> None:
-        self.node.sdo[0x1016][1].raw = 0
+        self._write_refusable(0x1016, 1, 0, "disarming the watchdog (0x1016)")
+
+    def _write_refusable(self, index: int, subindex: int, value: int, what: str) -> None:
+        """Write an object; a refusal raises DriveError with the drive's reason (0x2130 sub 4)."""
+        try:
+            self.node.sdo[index][subindex].raw = value
+        except canopen.SdoAbortedError as error:
+            raise DriveError(f"the drive refused {what}: {self.last_error()} ({error})") from None
 
     # ------------------------------------------------------------------ parameters
     def _variable(self, name: str) -> canopen.sdo.base.Variable:
@@ -208,8 +345,8 @@ class DriveClient:
         )
 
     def save(self) -> None:
-        """Store the parameters in the drive (0x1010 "save")."""
-        self.node.sdo[0x1010][1].raw = SIGNATURE_SAVE
+        """Store the parameters in the drive (0x1010 "save"); a refusal names the drive's reason."""
+        self._write_refusable(0x1010, 1, SIGNATURE_SAVE, "storing the parameters (0x1010)")
 
     def restore_defaults(self) -> None:
         """Restore the factory defaults (0x1011 "load")."""
@@ -217,7 +354,9 @@ class DriveClient:
 
     # ------------------------------------------------------------------ session
     def open_session(self) -> None:
-        self.node.sdo["session"]["command"].raw = 1
+        """Open the commissioning session (the drive snapshots its parameters; its owner is the
+        watchdog's producer, this host)."""
+        self._write_refusable(0x2100, 1, 1, "opening the commissioning session (0x2100)")
 
     def commit_session(self) -> None:
         self.node.sdo["session"]["command"].raw = 2
@@ -228,6 +367,21 @@ class DriveClient:
 
     def session_open(self) -> bool:
         return bool(self.node.sdo["session"]["state"].raw)
+
+    def session_owner(self) -> int | None:
+        """The host node id that holds the open session (0x2100 sub 3; 0 when closed); None for a drive
+        without the object."""
+        try:
+            return int.from_bytes(self.node.sdo.upload(0x2100, 3)[:1], "little")
+        except canopen.SdoAbortedError:
+            return None
+
+    def check_no_session(self) -> None:
+        """Raise DriveError when another host's commissioning session is open on the drive."""
+        if self.session_open():
+            owner = self.session_owner()
+            host = "another host" if owner is None else f"host 0x{owner:02X}"
+            raise DriveError(f"node {self.node_id} is in a commissioning session of {host}")
 
     # ------------------------------------------------------------------ state and commands
     def status(self) -> DriveState:
@@ -243,7 +397,7 @@ class DriveClient:
     def last_error(self) -> str:
         try:
             return str(self.node.sdo["drive_status"]["last_error"].raw)
-        except canopen.SdoCommunicationError:
+        except (canopen.SdoCommunicationError, canopen.SdoAbortedError):
             return "no answer"
 
     def set_operational(self) -> None:
@@ -261,8 +415,19 @@ class DriveClient:
         self.node.sdo[0x6040].raw = 0x00
 
     def reset_fault(self) -> None:
+        """The CiA 402 fault reset: controlword bit 7 rising (0x00, then 0x80); the drive stays disabled."""
         self.node.sdo[0x6040].raw = 0x00
         self.node.sdo[0x6040].raw = 0x80
+        self.node.sdo[0x6040].raw = 0x00
+
+    def clear_faults(self) -> DriveState:
+        """The fault reset, then the drive's state read back."""
+        self.reset_fault()
+        return self.status()
+
+    def error_code(self) -> int:
+        """The CiA 402 error code (0x603F; 0 when there is none)."""
+        return int(self.node.sdo[0x603F].raw)
 
     def _controlword_path(self, words: list[int]) -> None:
         for word in words:

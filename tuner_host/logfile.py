@@ -60,6 +60,8 @@ __all__ = [
     "DropCount",
     "LogFormatError",
     "LogProblem",
+    "LogStream",
+    "iter_log",
     "parse_candump_lines",
     "read_log",
 ]
@@ -306,7 +308,9 @@ class _CandumpParser:
         self.problems: list[LogProblem] = []
         self.dropcounts: list[DropCount] = []
         self.n_default = 0  # frames in the default format
-        self.n_none_fast = 0  # fast-path frames without timestamp
+        self.n_none_fast = 0  # fast-path frames without timestamp (not yet taken)
+        self.n_abs = self.n_rel = self.n_none = 0  # frames taken, by timestamp kind
+        self.n_frames = 0  # frames taken
         self.last_default = False
         self.err_continuation = -10  # line of the last error frame or its -e explanation line
         self.date_cache: dict[str, float] = {}
@@ -618,15 +622,17 @@ class _CandumpParser:
 
     # --- result --------------------------------------------------------------------------------------
 
-    def finish(self) -> CanLog:
+    def _take_arrays(self) -> dict[str, np.ndarray] | None:
+        """The frames parsed since the last call, merged in file order (None: none); the buffers are
+        emptied and the timestamp kinds counted."""
         parts: list[dict[str, np.ndarray]] = []
-        n_abs = n_rel = n_none = 0
         for f in self.fast:
             absolute = f["absolute"]
-            n_abs += int(absolute.sum())
-            n_rel += int(absolute.size - absolute.sum())
+            self.n_abs += int(absolute.sum())
+            n_rel = int(absolute.size - absolute.sum())
             if f["has_ts"] is not None:
                 n_rel -= int(absolute.size - f["has_ts"].sum())
+            self.n_rel += n_rel
             m = len(f["line"])
             parts.append(
                 {
@@ -644,13 +650,14 @@ class _CandumpParser:
                     "data": f["data"],
                 }
             )
-        n_none += self.n_none_fast
+        self.n_none += self.n_none_fast
+        self.n_none_fast = 0
         if self.slow:
             cols = list(zip(*self.slow, strict=True))
             kinds = cols[2]
-            n_abs += kinds.count("absolute")
-            n_rel += kinds.count("relative")
-            n_none += kinds.count("none")
+            self.n_abs += kinds.count("absolute")
+            self.n_rel += kinds.count("relative")
+            self.n_none += kinds.count("none")
             is_fd = np.array(cols[8], dtype=bool)
             width = 64 if is_fd.any() else 8
             data = np.frombuffer(b"".join([d.ljust(width, b"\0") for d in cols[12]]), dtype=np.uint8)
@@ -672,22 +679,10 @@ class _CandumpParser:
                     "data": data.reshape(-1, width),
                 }
             )
-        n_frames = sum(len(p["line"]) for p in parts)
-        n_l = n_frames - self.n_default
-        fmt = "candump-L" if n_l >= n_frames - n_l else "candump-default"
-        if n_frames == 0:
-            fmt = "candump"
-        kinds = [k for k, c in (("absolute", n_abs), ("relative", n_rel), ("none", n_none)) if c]
-        log = CanLog(
-            path=self.path,
-            format=fmt,
-            problems=self.problems,
-            dropcounts=self.dropcounts,
-            timestamp_kind=kinds[0] if len(kinds) == 1 else ("none" if not kinds else "mixed"),
-            unterminated_last_line=self.unterminated,
-        )
+        self.fast, self.slow = [], []
         if not parts:
-            return log
+            return None
+        self.n_frames += sum(len(p["line"]) for p in parts)
         width = max(p["data"].shape[1] for p in parts)
         for p in parts:
             if p["data"].shape[1] < width:
@@ -696,10 +691,38 @@ class _CandumpParser:
         if len(parts) > 1:
             order = np.argsort(merged["line"], kind="stable")
             merged = {name: a[order] for name, a in merged.items()}
-        for name, a in merged.items():
-            setattr(log, name, a)
+        return merged
+
+    def take(self) -> CanLog:
+        """The frames parsed since the last ``take`` (a chunk of the file, in file order); the file's
+        diagnostics stay with the parser."""
+        arrays = self._take_arrays()
+        return CanLog(path=self.path, format="candump", **(arrays or {}))
+
+    def finish(self) -> CanLog:
+        arrays = self._take_arrays()
+        n_l = self.n_frames - self.n_default
+        fmt = "candump-L" if n_l >= self.n_frames - n_l else "candump-default"
+        if self.n_frames == 0:
+            fmt = "candump"
+        log = CanLog(
+            path=self.path,
+            format=fmt,
+            problems=self.problems,
+            dropcounts=self.dropcounts,
+            timestamp_kind=self.timestamp_kind(),
+            unterminated_last_line=self.unterminated,
+            **(arrays or {}),
+        )
         log.backwards_timestamps = _count_backwards(log.timestamp)
         return log
+
+    def timestamp_kind(self) -> str:
+        """ "absolute", "relative", "none" or "mixed" over the frames taken so far."""
+        kinds = [
+            k for k, c in (("absolute", self.n_abs), ("relative", self.n_rel), ("none", self.n_none)) if c
+        ]
+        return kinds[0] if len(kinds) == 1 else ("none" if not kinds else "mixed")
 
 
 def _count_backwards(ts: np.ndarray) -> int:
@@ -780,31 +803,50 @@ def _suffix_format(path: Path) -> tuple[str, bool]:
     )
 
 
+def _check_candump_magic(path: Path, gz: bool) -> None:
+    """Refuse a binary file named like candump text."""
+    if gz:
+        return
+    with open(path, "rb") as fb:
+        head = fb.read(16)
+    for magic, kind in _MAGIC:
+        if head.startswith(magic):
+            raise LogFormatError(
+                f"{path}: line 1: this is a {kind} file, not candump text (pass fmt={kind!r} or rename)"
+                if kind != "gzip"
+                else f"{path}: line 1: gzip-compressed; name it {path.name}.gz"
+            )
+
+
+def _text_blocks(f) -> Iterator[str]:
+    while chunk := f.read(_BLOCK_CHARS):
+        yield chunk
+
+
 def _read_candump(path: Path, gz: bool) -> CanLog:
-    if not gz:
-        with open(path, "rb") as fb:
-            head = fb.read(16)
-        for magic, kind in _MAGIC:
-            if head.startswith(magic):
-                raise LogFormatError(
-                    f"{path}: line 1: this is a {kind} file, not candump text (pass fmt={kind!r} or rename)"
-                    if kind != "gzip"
-                    else f"{path}: line 1: gzip-compressed; name it {path.name}.gz"
-                )
+    _check_candump_magic(path, gz)
     opener = gzip.open if gz else open
     with opener(path, "rt", encoding="utf-8", errors="replace", newline="") as f:
-
-        def blocks() -> Iterator[str]:
-            while chunk := f.read(_BLOCK_CHARS):
-                yield chunk
-
         try:
-            return _parse_text_blocks(blocks(), str(path))
+            return _parse_text_blocks(_text_blocks(f), str(path))
         except (OSError, EOFError) as exc:  # e.g. a corrupt .gz
             raise LogFormatError(f"{path}: {exc}") from exc
 
 
 def _read_python_can(path: Path, fmt: str, gz: bool) -> CanLog:
+    reader = _open_python_can(path, fmt, gz)
+    problems: list[LogProblem] = []
+    rows: list[can.Message] = []
+    try:
+        rows = list(_messages_or_problem(reader, path, fmt, problems))
+    finally:
+        reader.stop()
+    log = _log_of_messages(rows, path, fmt, 1)
+    log.problems = problems
+    return log
+
+
+def _open_python_can(path: Path, fmt: str, gz: bool):
     from can.io.generic import BinaryIOMessageReader
     from can.io.player import MESSAGE_READERS
 
@@ -813,38 +855,47 @@ def _read_python_can(path: Path, fmt: str, gz: bool) -> CanLog:
     try:
         if gz:
             binary = issubclass(reader_type, BinaryIOMessageReader)
-            reader = reader_type(gzip.open(path, "rb" if binary else "rt"), **kwargs)  # noqa: SIM115
-        else:
-            reader = reader_type(str(path), **kwargs)
+            return reader_type(gzip.open(path, "rb" if binary else "rt"), **kwargs)  # noqa: SIM115
+        return reader_type(str(path), **kwargs)
     except Exception as exc:  # noqa: BLE001 - any failure to open is a format problem of this file
         raise LogFormatError(f"{path}: cannot read as {fmt}: {type(exc).__name__}: {exc}") from exc
-    ts, ids, ext, rtr, err, fd, flags, dlc, chans, datas = ([] for _ in range(10))
-    problems: list[LogProblem] = []
+
+
+def _messages_or_problem(reader, path: Path, fmt: str, problems: list[LogProblem]) -> Iterator[can.Message]:
+    """The reader's messages; the exception that ends a read becomes a problem (LogFormatError when
+    not a single frame was read)."""
+    n = 0
     try:
         for msg in reader:
-            ts.append(msg.timestamp if msg.timestamp is not None else float("nan"))
-            ids.append(msg.arbitration_id)
-            ext.append(msg.is_extended_id)
-            rtr.append(msg.is_remote_frame)
-            err.append(msg.is_error_frame)
-            fd.append(msg.is_fd)
-            flags.append(CANFD_BRS * msg.bitrate_switch | CANFD_ESI * msg.error_state_indicator)
-            dlc.append(msg.dlc)
-            chans.append("" if msg.channel is None else sys.intern(str(msg.channel)))
-            datas.append(b"" if msg.is_remote_frame else bytes(msg.data[: msg.dlc]))
+            n += 1
+            yield msg
     except Exception as exc:  # noqa: BLE001 - python-can readers raise anything on corrupt input
-        if not ids:
+        if not n:
             raise LogFormatError(f"{path}: cannot read as {fmt}: {type(exc).__name__}: {exc}") from exc
-        problems.append(LogProblem(len(ids) + 1, "", f"reading stopped: {type(exc).__name__}: {exc}"))
-    finally:
-        reader.stop()
+        problems.append(LogProblem(n + 1, "", f"reading stopped: {type(exc).__name__}: {exc}"))
+
+
+def _log_of_messages(rows: list[can.Message], path: Path, fmt: str, first_number: int) -> CanLog:
+    """python-can messages as a CanLog; `first_number` is the frame number of the first."""
+    ts, ids, ext, rtr, err, fd, flags, dlc, chans, datas = ([] for _ in range(10))
+    for msg in rows:
+        ts.append(msg.timestamp if msg.timestamp is not None else float("nan"))
+        ids.append(msg.arbitration_id)
+        ext.append(msg.is_extended_id)
+        rtr.append(msg.is_remote_frame)
+        err.append(msg.is_error_frame)
+        fd.append(msg.is_fd)
+        flags.append(CANFD_BRS * msg.bitrate_switch | CANFD_ESI * msg.error_state_indicator)
+        dlc.append(msg.dlc)
+        chans.append("" if msg.channel is None else sys.intern(str(msg.channel)))
+        datas.append(b"" if msg.is_remote_frame else bytes(msg.data[: msg.dlc]))
     n = len(ids)
     is_fd = np.array(fd, dtype=bool)
     width = 64 if is_fd.any() else 8
     channel = np.empty(n, dtype=object)
     channel[:] = chans
     timestamp = np.array(ts, dtype=np.float64)
-    log = CanLog(
+    return CanLog(
         path=str(path),
         format=fmt,
         timestamp=timestamp,
@@ -857,13 +908,11 @@ def _read_python_can(path: Path, fmt: str, gz: bool) -> CanLog:
         dlc=np.array(dlc, dtype=np.int64),
         len8_dlc=np.zeros(n, dtype=np.uint8),
         data=np.frombuffer(b"".join([d.ljust(width, b"\0") for d in datas]), np.uint8).reshape(n, width),
-        line=np.arange(1, n + 1, dtype=np.int64),
+        line=np.arange(first_number, first_number + n, dtype=np.int64),
         channel=channel,
-        problems=problems,
         backwards_timestamps=_count_backwards(timestamp),
         timestamp_kind=_kind_of_seconds(timestamp),
     )
-    return log
 
 
 def _kind_of_seconds(ts: np.ndarray) -> str:
@@ -874,6 +923,18 @@ def _kind_of_seconds(ts: np.ndarray) -> str:
     return "absolute" if absolute.all() else ("relative" if not absolute.any() else "mixed")
 
 
+def _resolve_format(p: Path, fmt: str | None) -> tuple[str, bool]:
+    """(format, gzip) of `p`: from the suffix unless `fmt` is given."""
+    if fmt is None:
+        return _suffix_format(p)
+    gz = p.suffix.lower() == ".gz"
+    if fmt in _CANDUMP_FORMATS:
+        return "candump", gz
+    if fmt.lstrip(".").lower() in _PYTHON_CAN_FORMATS:
+        return fmt.lstrip(".").lower(), gz
+    raise LogFormatError(f"{p}: unknown format {fmt!r}")
+
+
 def read_log(path: str | os.PathLike, fmt: str | None = None) -> CanLog:
     """Read a capture; the format comes from the suffix unless `fmt` is given.
 
@@ -882,16 +943,113 @@ def read_log(path: str | os.PathLike, fmt: str | None = None) -> CanLog:
     unknown suffix or format or a file that cannot be read as a whole, ``OSError`` if it cannot be opened.
     """
     p = Path(os.fspath(path))
-    if fmt is None:
-        fmt, gz = _suffix_format(p)
-    else:
-        gz = p.suffix.lower() == ".gz"
-        if fmt in _CANDUMP_FORMATS:
-            fmt = "candump"
-        elif fmt.lstrip(".").lower() in _PYTHON_CAN_FORMATS:
-            fmt = fmt.lstrip(".").lower()
-        else:
-            raise LogFormatError(f"{p}: unknown format {fmt!r}")
+    fmt, gz = _resolve_format(p, fmt)
     if fmt == "candump":
         return _read_candump(p, gz)
     return _read_python_can(p, fmt, gz)
+
+
+STREAM_CHUNK_FRAMES = 1 << 16  # python-can formats: frames per chunk of a LogStream
+MAX_PROBLEMS_KEPT = 1000  # a LogStream keeps the first broken lines (all are counted)
+
+
+class LogStream:
+    """A capture read chunk by chunk, for logs of any size: memory is one block of the file.
+
+    Iterating gives ``CanLog`` chunks in file order (frames only; ``line`` numbers are the file's).
+    While it runs, ``problems`` holds the first `MAX_PROBLEMS_KEPT` broken lines (``n_problems``
+    counts all), ``dropcounts`` the DROPCOUNT lines and ``frames`` the frames read; ``new_problems()``
+    gives the problems found since its last call. The format is checked when the stream is made
+    (``LogFormatError`` as ``read_log``); iterate once.
+    """
+
+    def __init__(self, path: str | os.PathLike, fmt: str | None = None) -> None:
+        self.path = Path(os.fspath(path))
+        self.format, self._gz = _resolve_format(self.path, fmt)
+        if self.format == "candump":
+            _check_candump_magic(self.path, self._gz)
+        elif not self.path.exists():
+            raise FileNotFoundError(f"{self.path}: no such file")
+        self.problems: list[LogProblem] = []
+        self.n_problems = 0
+        self.dropcounts: list[DropCount] = []
+        self.frames = 0
+        self._reported = 0
+
+    @property
+    def dropped(self) -> int:
+        """Total of the DROPCOUNT counts."""
+        return sum(d.count for d in self.dropcounts)
+
+    def new_problems(self) -> list[LogProblem]:
+        """Problems kept since the last call."""
+        new = self.problems[self._reported :]
+        self._reported = len(self.problems)
+        return new
+
+    def _add_problems(self, problems: list[LogProblem]) -> None:
+        self.n_problems += len(problems)
+        room = MAX_PROBLEMS_KEPT - len(self.problems)
+        if room > 0:
+            self.problems.extend(problems[:room])
+
+    def __iter__(self) -> Iterator[CanLog]:
+        chunks = self._candump() if self.format == "candump" else self._python_can()
+        for chunk in chunks:
+            self.frames += len(chunk)
+            if len(chunk):
+                yield chunk
+
+    def _candump(self) -> Iterator[CanLog]:
+        parser = _CandumpParser(str(self.path))
+        opener = gzip.open if self._gz else open
+        gc_was_enabled = gc.isenabled()
+        try:
+            with opener(self.path, "rt", encoding="utf-8", errors="replace", newline="") as f:
+                pending = ""
+                blocks = _text_blocks(f)
+                while True:
+                    try:
+                        chunk = next(blocks, None)
+                    except (OSError, EOFError) as exc:  # e.g. a corrupt .gz
+                        raise LogFormatError(f"{self.path}: {exc}") from exc
+                    gc.disable()  # as _parse_text_blocks: the parse makes no cycles
+                    if chunk is None:
+                        parser.feed(pending, final=True)
+                    else:
+                        text = pending + chunk
+                        cut = text.rfind("\n") + 1
+                        pending = text[cut:]
+                        if cut:
+                            parser.feed(text[:cut], final=False)
+                    taken = parser.take()
+                    self._add_problems(parser.problems)
+                    parser.problems = []
+                    self.dropcounts += parser.dropcounts
+                    parser.dropcounts = []
+                    if gc_was_enabled:
+                        gc.enable()
+                    yield taken
+                    if chunk is None:
+                        return
+        finally:
+            if gc_was_enabled:
+                gc.enable()
+
+    def _python_can(self) -> Iterator[CanLog]:
+        reader = _open_python_can(self.path, self.format, self._gz)
+        problems: list[LogProblem] = []
+        try:
+            messages = _messages_or_problem(reader, self.path, self.format, problems)
+            number = 1
+            while batch := list(islice(messages, STREAM_CHUNK_FRAMES)):
+                yield _log_of_messages(batch, self.path, self.format, number)
+                number += len(batch)
+        finally:
+            reader.stop()
+            self._add_problems(problems)
+
+
+def iter_log(path: str | os.PathLike, fmt: str | None = None) -> LogStream:
+    """A capture read chunk by chunk (``LogStream``): the same frames as ``read_log`` in bounded memory."""
+    return LogStream(path, fmt)

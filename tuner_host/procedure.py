@@ -116,6 +116,16 @@ def capture_from_frames(
     )
 
 
+MEASUREMENT_RETRIES = 2
+"""A capture that loses too many samples is measured again with the same settings this many more times
+before the session gives up (a replay skips such a capture exactly as the live session did)."""
+
+
+def lost_too_much(capture: Capture, max_lost_share: float) -> bool:
+    """More samples missing in the capture's window than `max_lost_share` of those expected?"""
+    return capture.lost > max_lost_share * capture.expected
+
+
 def estimate(capture: Capture) -> LoopMeasurement:
     """L, T and coherence of a capture at the PRBS's excited bins."""
     bins = excited_bins(capture.spec)

@@ -1,10 +1,27 @@
 """Offline re-analysis of a captured commissioning session (``servo-tune replay``, ``servo-tune listen``).
 
 A session log holds everything the live session computed from: the SDO transactions (values read from
-and written to the drive) and the stream frames of every measurement. ``reconstruct_sessions`` finds,
-for each node, each session (between the commissioning-session open and its commit or abort), and
-replays it through the same functions the live session uses (``procedure``): a log recorded from a
-live ``servo-tune tune`` gives bit for bit the same FRF arrays and result.
+and written to the drive) and the stream frames of every measurement. ``LogReplay`` walks a log chunk
+by chunk (memory: one chunk plus the open session's measurements), finds for each node each session
+(between the commissioning-session open and its commit or abort) and hands it over when it ends;
+``replay_session`` re-runs it through the same functions the live session uses (``procedure``): a log
+recorded from a live ``servo-tune tune`` gives bit for bit the same FRF arrays and result.
+
+Damage is repaired where the log itself says how, and refused otherwise (``ReplayError``):
+
+* stream frames: the live capture keeps the frames that continue the 14-bit tick counter
+  (``capture.CounterProgression``); frames it would leave out are put back at their tick when that
+  tick is a hole of the window (frames out of order) and dropped when the same frame is there already
+  (exact duplicates); what lies outside the window stays out, as it would have live;
+* SDO frames: an exact repeat of the previous frame in the same direction is dropped (a duplicate or
+  the client's retry); an answer without request, a request left unanswered, a segment out of
+  sequence are counted, and a session that holds one is refused (its settings are not certain);
+* the live rule on lost samples (``procedure.lost_too_much``): a measurement that lost too much and is
+  followed by a repeat with the same settings was measured again live and is skipped; one that lost
+  too much without a repeat is refused (the live session would have measured it again);
+* the design is checked against what the session wrote before each verification (Kp, Tn, filters as
+  the drive's REAL32), and the verdicts against what the session did next (back off, commit);
+* a session without its commit or abort is incomplete and refused.
 
 The SDO decoding here is passive (it reads both directions of a transfer); the canopen library only
 implements the active client and server ends.
@@ -13,7 +30,7 @@ implements the active client and server ends.
 from __future__ import annotations
 
 import struct
-from collections.abc import Iterable
+from collections.abc import Iterable, Iterator
 from dataclasses import dataclass, field
 from pathlib import Path
 
@@ -22,13 +39,17 @@ import numpy as np
 from canopen.objectdictionary import ODRecord, ODVariable
 
 from drive_emulator.excitation import ExcitationSpec
+from drive_emulator.filters import FILTER_FIELDS, FilterSpec
 from drive_emulator.object_dictionary import velocity_from_bus
-from drive_emulator.stream import COB_VELOCITY_STREAM
+from drive_emulator.stream import COB_VELOCITY_STREAM, COUNTER_MODULO
 from drive_emulator.timing import TS_V
 
+from .capture import CounterProgression, _nearest_agreeing
 from .client import DEFAULT_EDS, PARAMETER_INDICES, _choices
 from .fit import MotorData
+from .pi_design import PIDesign
 from .procedure import (
+    MEASUREMENT_RETRIES,
     STEP_SETTLE_S,
     Capture,
     back_off,
@@ -36,6 +57,7 @@ from .procedure import (
     capture_from_frames,
     estimate,
     judge_verification,
+    lost_too_much,
     plan_tuning,
     set_report_result,
     step_from_frames,
@@ -45,21 +67,40 @@ from .stability import integrators
 SDO_REQUEST, SDO_RESPONSE = 0x600, 0x580
 SESSION_OPEN, SESSION_COMMIT, SESSION_ABORT = 1, 2, 3
 MANUFACTURER_INDICES = range(0x2000, 0x6000)
+STREAM_ENABLE = (0x2120, 1)
+MAX_WINDOW_FRAMES = 1 << 19
+"""Stream frames kept of one measurement window (131 s at 4 kHz, 4 MiB): a session's longest
+measurement (14-bit PRBS, 5 periods, about 20 s) fits many times; a stream left on longer (a dead
+host's) is not a measurement and is not kept."""
+MAX_PROBLEMS_KEPT = 20  # SDO problems kept per session for the messages (all are counted)
+# settings a repeated measurement has in common with the one it repeats
+_SETTING_PREFIXES = ("excitation.", "velocity_loop.", "filter")
+# function codes of a node's own CANopen frames (EMCY, TPDO1-4, RPDO1, SDO, heartbeat)
+_OWN_FUNCTIONS = np.array([0x1, 0x3, 0x4, 0x5, 0x7, 0x9, 0xB, 0xC, 0xE])
 
 
 class ReplayError(ValueError):
-    """The log holds no measurement that can be replayed, or not a complete one."""
+    """The log cannot be replayed as the live session ran: the message says what was found."""
+
+
+class NotATuningSession(ReplayError):
+    """A complete session that holds no tuning measurement (e.g. ``servo-tune measure``): nothing to
+    replay, and nothing wrong with the log."""
 
 
 @dataclass(frozen=True)
 class Frames:
-    """The frames of a log as arrays (what ``logfile.CanLog`` provides)."""
+    """A chunk of a log's frames as arrays (what ``logfile.CanLog`` provides), in log order."""
 
     arbitration_id: np.ndarray
     data: np.ndarray  # (n, 8) uint8, zero padded
     dlc: np.ndarray
     timestamp: np.ndarray
-    valid: np.ndarray  # bool: a classical data frame (not RTR, error or FD)
+    valid: np.ndarray  # bool: a classical base data frame (not extended, RTR, error or FD)
+    line: np.ndarray | None = None  # the log's line numbers (None: position + 1)
+
+    def __len__(self) -> int:
+        return int(self.arbitration_id.shape[0])
 
     @classmethod
     def from_log(cls, log) -> Frames:
@@ -67,7 +108,12 @@ class Frames:
         valid = ~(np.asarray(log.is_remote) | np.asarray(log.is_error) | np.asarray(log.is_fd))
         valid &= ~np.asarray(log.is_extended)
         return cls(
-            np.asarray(log.arbitration_id), data, np.asarray(log.dlc), np.asarray(log.timestamp), valid
+            np.asarray(log.arbitration_id),
+            data,
+            np.asarray(log.dlc),
+            np.asarray(log.timestamp),
+            valid,
+            np.asarray(log.line),
         )
 
     @classmethod
@@ -101,100 +147,150 @@ class Transfer:
     abort_code: int
     request_pos: int  # position of its first request frame in the log
     end_pos: int  # position of its last response frame
+    line: int = 0  # the log line of its first request frame
 
 
-def sdo_transfers(frames: Frames, node_id: int) -> list[Transfer]:
-    """Decode the SDO transfers of `node_id` (expedited and segmented, both directions)."""
-    req_id, resp_id = SDO_REQUEST + node_id, SDO_RESPONSE + node_id
-    positions = np.flatnonzero(
-        frames.valid
-        & ((frames.arbitration_id == req_id) | (frames.arbitration_id == resp_id))
-        & (frames.dlc == 8)
-    )
-    transfers: list[Transfer] = []
-    pending: dict | None = None
-    for pos in positions:
-        data = bytes(frames.data[pos])
+@dataclass
+class _Pending:
+    kind: str
+    index: int
+    sub: int
+    start: int
+    line: int
+    data: bytes = b""
+    segmented: bool = False
+    initiated: bool = False  # the server answered the initiate (segmented transfers)
+    toggle: int = 0
+    last: bool = False  # the client sent the last download segment
+
+
+class SdoDecoder:
+    """One node's SDO transfers, decoded frame by frame from both directions (expedited and segmented).
+
+    Never raises on the bus's content: a frame that does not fit the transfer in progress ends it as a
+    problem (``problems``: log line and what was wrong). An exact repeat of the previous frame in the
+    same direction, with nothing from the other side between, is dropped (``duplicates``): a copied
+    line, or the client's retry of a request that timed out.
+    """
+
+    def __init__(self, node_id: int) -> None:
+        self.node_id = node_id
+        self.pending: _Pending | None = None
+        self.problems: list[tuple[int, str]] = []
+        self.n_problems = 0  # all problems (``problems`` may be emptied by its reader)
+        self.duplicates = 0
+        self._last_frame: bytes | None = None
+        self._last_request: bool | None = None
+
+    def _problem(self, line: int, text: str) -> None:
+        self.n_problems += 1
+        self.problems.append((line, text))
+
+    def feed(
+        self, pos: int, line: int, request: bool, data: bytes
+    ) -> tuple[_Pending | None, Transfer | None]:
+        """One SDO frame of the node (8 bytes); returns (a transfer that starts here, one that ends here)."""
+        if request == self._last_request and data == self._last_frame:
+            self.duplicates += 1
+            return None, None
+        self._last_request, self._last_frame = request, data
+        return self._request(pos, line, data) if request else (None, self._response(pos, line, data))
+
+    def _unanswered(self, line: int) -> None:
+        p = self.pending
+        if p is not None:
+            self._problem(
+                p.line, f"SDO {p.kind} of 0x{p.index:04X}.{p.sub} has no answer (next request on line {line})"
+            )
+        self.pending = None
+
+    def _request(self, pos: int, line: int, data: bytes) -> tuple[_Pending | None, Transfer | None]:
         command = data[0]
-        if frames.arbitration_id[pos] == req_id:
-            ccs = command >> 5
-            if ccs == 1:  # initiate download
-                index, sub = struct.unpack_from("<HB", data, 1)
+        ccs = command >> 5
+        p = self.pending
+        if ccs in (1, 2):  # initiate download (write) / upload (read)
+            self._unanswered(line)
+            index, sub = struct.unpack_from("<HB", data, 1)
+            p = _Pending("write" if ccs == 1 else "read", index, sub, pos, line)
+            if ccs == 1:
                 if command & 0x02:  # expedited
                     size = 4 - ((command >> 2) & 3) if command & 0x01 else 4
-                    pending = {
-                        "kind": "write",
-                        "index": index,
-                        "sub": sub,
-                        "data": data[4 : 4 + size],
-                        "start": pos,
-                        "segmented": False,
-                    }
+                    p.data = data[4 : 4 + size]
                 else:
-                    pending = {
-                        "kind": "write",
-                        "index": index,
-                        "sub": sub,
-                        "data": b"",
-                        "start": pos,
-                        "segmented": True,
-                    }
-            elif ccs == 0 and pending and pending["kind"] == "write" and pending["segmented"]:
-                size = 7 - ((command >> 1) & 7)
-                pending["data"] += data[1 : 1 + size]
-                pending["last"] = bool(command & 0x01)
-            elif ccs == 2:  # initiate upload
-                index, sub = struct.unpack_from("<HB", data, 1)
-                pending = {
-                    "kind": "read",
-                    "index": index,
-                    "sub": sub,
-                    "data": b"",
-                    "start": pos,
-                    "segmented": False,
-                }
-            elif ccs == 4 and pending:  # the client aborted
-                transfers.append(_transfer(pending, pos, False, struct.unpack_from("<I", data, 4)[0]))
-                pending = None
-            continue
-        if pending is None:
-            continue
-        scs = command >> 5
-        if scs == 4:  # abort
-            transfers.append(_transfer(pending, pos, False, struct.unpack_from("<I", data, 4)[0]))
-            pending = None
-        elif pending["kind"] == "write":
-            if scs == 3 and not pending["segmented"] or scs == 1 and pending.get("last"):
-                transfers.append(_transfer(pending, pos, True, 0))
-                pending = None
-        elif scs == 2:  # initiate upload response
-            if command & 0x02:
-                size = 4 - ((command >> 2) & 3) if command & 0x01 else 4
-                pending["data"] = data[4 : 4 + size]
-                transfers.append(_transfer(pending, pos, True, 0))
-                pending = None
-            else:
-                pending["segmented"] = True
-        elif scs == 0 and pending["segmented"]:
+                    p.segmented = True
+            self.pending = p
+            return p, None
+        if ccs == 4:  # the client aborted
+            if p is None:
+                return None, None
+            self.pending = None
+            return None, self._done(p, pos, False, struct.unpack_from("<I", data, 4)[0])
+        if ccs == 0 and p is not None and p.kind == "write" and p.segmented and p.initiated and not p.last:
+            if (command >> 4) & 1 != p.toggle:
+                return None, self._broken(line, "download segment with the wrong toggle bit")
             size = 7 - ((command >> 1) & 7)
-            pending["data"] += data[1 : 1 + size]
-            if command & 0x01:
-                transfers.append(_transfer(pending, pos, True, 0))
-                pending = None
-    return transfers
+            p.data += data[1 : 1 + size]
+            p.last = bool(command & 0x01)
+            return None, None
+        if ccs == 3 and p is not None and p.kind == "read" and p.segmented:
+            if (command >> 4) & 1 != p.toggle:
+                return None, self._broken(line, "upload segment request with the wrong toggle bit")
+            return None, None
+        self._unanswered(line)
+        self._problem(line, f"SDO request 0x{command:02X} outside a transfer")
+        return None, None
 
+    def _broken(self, line: int, text: str) -> None:
+        p = self.pending
+        where = f" of 0x{p.index:04X}.{p.sub} (begun on line {p.line})" if p is not None else ""
+        self._problem(line, f"SDO {text}{where}")
+        self.pending = None
 
-def _transfer(pending: dict, end: int, ok: bool, code: int) -> Transfer:
-    return Transfer(
-        pending["kind"],
-        pending["index"],
-        pending["sub"],
-        bytes(pending["data"]),
-        ok,
-        code,
-        int(pending["start"]),
-        int(end),
-    )
+    def _response(self, pos: int, line: int, data: bytes) -> Transfer | None:
+        command = data[0]
+        scs = command >> 5
+        p = self.pending
+        if p is None:
+            self._problem(line, f"SDO answer 0x{command:02X} without a request")
+            return None
+        if scs == 4:  # abort
+            self.pending = None
+            return self._done(p, pos, False, struct.unpack_from("<I", data, 4)[0])
+        initiate = (p.kind == "write" and scs == 3) or (p.kind == "read" and scs == 2)
+        if initiate:
+            if p.initiated or struct.unpack_from("<HB", data, 1) != (p.index, p.sub):
+                return self._broken(line, f"answer 0x{command:02X} does not fit the transfer")
+            if p.kind == "write":
+                if not p.segmented:
+                    self.pending = None
+                    return self._done(p, pos, True, 0)
+                p.initiated = True
+                return None
+            if command & 0x02:  # expedited upload
+                size = 4 - ((command >> 2) & 3) if command & 0x01 else 4
+                p.data = data[4 : 4 + size]
+                self.pending = None
+                return self._done(p, pos, True, 0)
+            p.segmented = p.initiated = True
+            return None
+        segment = (p.kind == "write" and scs == 1) or (p.kind == "read" and scs == 0)
+        if not (segment and p.initiated) or (command >> 4) & 1 != p.toggle:
+            return self._broken(line, f"answer 0x{command:02X} out of sequence")
+        p.toggle ^= 1
+        if p.kind == "write":
+            if not p.last:
+                return None
+        else:
+            size = 7 - ((command >> 1) & 7)
+            p.data += data[1 : 1 + size]
+            if not command & 0x01:
+                return None
+        self.pending = None
+        return self._done(p, pos, True, 0)
+
+    @staticmethod
+    def _done(p: _Pending, end: int, ok: bool, code: int) -> Transfer:
+        return Transfer(p.kind, p.index, p.sub, bytes(p.data), ok, code, p.start, end, p.line)
 
 
 class ObjectNames:
@@ -225,14 +321,18 @@ class ObjectNames:
         """A writable parameter of the table (what the live session backs up)."""
         return name in self._writable
 
-    def decode(self, transfer: Transfer) -> tuple[str, object, object]:
-        """(name, value as the client reads it, raw value) of a transfer's data."""
+    def decode(self, transfer: Transfer) -> tuple[str, object, object] | None:
+        """(name, value as the client reads it, raw value) of a transfer's data; None when the data
+        does not decode as the object's type (a wrong length, say)."""
         name, var = self._by_address.get((transfer.index, transfer.subindex), (None, None))
         if var is None:
             return f"0x{transfer.index:04X}.{transfer.subindex}", transfer.data, transfer.data
-        raw = var.decode_raw(transfer.data)
-        choices = _choices(var)
-        value = choices.get(int(raw), int(raw)) if choices else raw
+        try:
+            raw = var.decode_raw(transfer.data)
+            choices = _choices(var)
+            value = choices.get(int(raw), int(raw)) if choices else raw
+        except (canopen.objectdictionary.ObjectDictionaryError, struct.error, ValueError, TypeError):
+            return None
         return name, value, raw
 
 
@@ -241,11 +341,27 @@ class Measurement:
     """One stream window of a session, with the drive's settings when it started."""
 
     stream_start: int
-    frames: np.ndarray
+    frames: np.ndarray  # in log order, as the window holds them
     settings: dict
     start_tick: int | None  # None: no excitation (a step)
     target_velocity: float | None
     position: int  # log position of its end
+    line: int = 0  # log line of its stream enable
+    end_reason: object = None  # the excitation's end reason, when the session read it
+    overflow: int = 0  # frames beyond MAX_WINDOW_FRAMES, not kept
+
+    def same_settings(self, other: Measurement) -> bool:
+        """The same excitation, gains and filters: the live session's repeat of a lossy capture."""
+
+        def key(m: Measurement) -> dict:
+            return {k: v for k, v in m.settings.items() if k.startswith(_SETTING_PREFIXES)}
+
+        return key(self) == key(other)
+
+    @property
+    def ended_early(self) -> bool:
+        """The excitation ended before the session stopped it (the live session did not use it)."""
+        return self.end_reason not in (None, "none", 0)
 
 
 @dataclass
@@ -253,101 +369,453 @@ class SessionLog:
     """What one session did, in order."""
 
     node_id: int
+    line: int = 0  # log line of its open
     reads: dict = field(default_factory=dict)  # first value read of each object
     backup: dict = field(default_factory=dict)
     kp_measure: float | None = None
     measurements: list[Measurement] = field(default_factory=list)
     outcome_command: int | None = None  # 2 commit, 3 abort
     saved: bool = False
-    lost_frames: dict = field(default_factory=dict)
+    host_id: int | None = None
+    design_writes: int = 0  # gain and filter writes after the last PRBS measurement
+    sdo_problems: list[tuple[int, str]] = field(default_factory=list)
+    sdo_problem_count: int = 0
+    sdo_duplicates: int = 0
+    missing: list[str] = field(default_factory=list)  # what a session cut by the log's end lacks
 
 
-def find_nodes(frames: Frames) -> list[int]:
-    """Nodes that answered SDO requests in the log."""
-    ids = frames.arbitration_id[frames.valid]
-    return sorted({int(i) - SDO_RESPONSE for i in np.unique(ids) if SDO_RESPONSE < i <= SDO_RESPONSE + 127})
+class _NodeTracker:
+    """One node's SDO decoder and session state machine, fed in log order."""
 
+    def __init__(self, node_id: int, names: ObjectNames) -> None:
+        self.node_id = node_id
+        self.names = names
+        self.decoder = SdoDecoder(node_id)
+        self.state: dict = {}
+        self.current: SessionLog | None = None
+        self.window: dict | None = None
+        self.finished: list[SessionLog] = []
+        self.host_id: int | None = None
+        self._problems_seen = 0
+        self._duplicates_seen = 0
 
-def split_sessions(frames: Frames, node_id: int, names: ObjectNames) -> list[SessionLog]:
-    """Walk the node's transfers and stream frames and cut them into sessions."""
-    transfers = sdo_transfers(frames, node_id)
-    stream_positions = np.flatnonzero(
-        frames.valid & (frames.arbitration_id == COB_VELOCITY_STREAM + node_id) & (frames.dlc == 8)
-    )
-    sessions: list[SessionLog] = []
-    current: SessionLog | None = None
-    state: dict = {}
-    stream_open: dict | None = None
-    for t in transfers:
-        name, value, raw = names.decode(t)
+    # ---------------------------------------------------------------- stream frames of the open window
+    def collect(self, data: np.ndarray) -> None:
+        w = self.window
+        if w is None or not data.shape[0]:
+            return
+        room = MAX_WINDOW_FRAMES - w["kept"]
+        if data.shape[0] > room:
+            w["overflow"] += data.shape[0] - max(room, 0)
+            data = data[: max(room, 0)]
+        if data.shape[0]:
+            w["frames"].append(np.array(data, copy=True))
+            w["kept"] += data.shape[0]
+
+    # ---------------------------------------------------------------- SDO frames
+    def sdo(self, pos: int, line: int, request: bool, data: bytes) -> None:
+        started, done = self.decoder.feed(pos, line, request, data)
+        self._account()
+        if (
+            started is not None
+            and self.current is not None
+            and self.window is None
+            and (
+                started.kind == "write"
+                and (started.index, started.sub) == STREAM_ENABLE
+                and started.data[:1] == b"\x01"
+            )
+        ):
+            # the live capture starts before the enable request is sent
+            self.window = {
+                "open_pos": started.start,
+                "line": started.line,
+                "frames": [],
+                "kept": 0,
+                "overflow": 0,
+                "confirmed": False,
+                "stream_start": None,
+                "start_tick": None,
+                "target": None,
+                "settings": None,
+                "end_reason": None,
+            }
+        if done is not None:
+            self._transfer(done)
+
+    def _account(self) -> None:
+        """Move the decoder's new problems and duplicates into the open session."""
+        problems = self.decoder.problems
+        if len(problems) > self._problems_seen and self.current is not None:
+            new = problems[self._problems_seen :]
+            self.current.sdo_problem_count += len(new)
+            room = MAX_PROBLEMS_KEPT - len(self.current.sdo_problems)
+            self.current.sdo_problems.extend(new[: max(room, 0)])
+        self._problems_seen = len(problems)
+        if len(problems) > 10 * MAX_PROBLEMS_KEPT:  # bounded: only the counts matter outside sessions
+            del problems[:]
+            self._problems_seen = 0
+        if self.current is not None:
+            self.current.sdo_duplicates += self.decoder.duplicates - self._duplicates_seen
+        self._duplicates_seen = self.decoder.duplicates
+
+    def _transfer(self, t: Transfer) -> None:
+        decoded = self.names.decode(t)
+        if decoded is None:
+            if self.current is not None:
+                self.current.sdo_problem_count += 1
+                if len(self.current.sdo_problems) < MAX_PROBLEMS_KEPT:
+                    self.current.sdo_problems.append(
+                        (
+                            t.line,
+                            f"SDO {t.kind} of 0x{t.index:04X}.{t.subindex}: {len(t.data)} data bytes "
+                            "do not decode",
+                        )
+                    )
+            return
+        name, value, raw = decoded
+        state, current, w = self.state, self.current, self.window
         if t.kind == "read" and t.ok:
             state[name] = value
             if current is not None:
                 current.reads.setdefault(name, value)
-                if names.writable(name) and "wrote_kp" not in state:
+                if self.names.writable(name) and "wrote_kp" not in state:
                     current.backup.setdefault(name, value)  # the session's backup (read_all)
                 if name == "velocity_loop.Kp" and current.kp_measure is None and "wrote_kp" in state:
                     current.kp_measure = float(value)
-            if name == "stream.start_tick" and stream_open is not None:
-                stream_open["stream_start"] = int(value)
-            if name == "excitation_control.start_tick" and stream_open is not None:
-                stream_open["start_tick"] = int(value)
-            continue
+            if w is not None:
+                if name == "stream.start_tick":
+                    w["stream_start"] = int(value)
+                elif name == "excitation_control.start_tick":
+                    w["start_tick"] = int(value)
+                elif name == "excitation_control.end_reason":
+                    w["end_reason"] = value
+            return
+        if (t.index, t.subindex) == STREAM_ENABLE and w is not None and not w["confirmed"] and not t.ok:
+            self.window = None  # the drive refused the stream: the live session stopped there
+            return
         if not (t.kind == "write" and t.ok):
-            continue
+            return
         state[name] = value
         if name == "session.command":
             if raw == SESSION_OPEN:
-                current = SessionLog(node_id)
-                sessions.append(current)
+                if current is not None:
+                    self._cut(f"its commit or abort (the next session opens on line {t.line})")
+                self.current = SessionLog(self.node_id, line=t.line, host_id=self.host_id)
                 state.pop("wrote_kp", None)
             elif current is not None and raw in (SESSION_COMMIT, SESSION_ABORT):
                 current.outcome_command = int(raw)
-                current = None
-            continue
+                self._end()
+            return
+        if name == "0x1016.1":
+            producer = int(raw) >> 16
+            if producer:
+                self.host_id = producer
+                if current is not None:
+                    current.host_id = producer
         if current is None:
-            continue
+            return
         if name == "velocity_loop.Kp":
             state["wrote_kp"] = True
+        if name.startswith(("velocity_loop.", "filter")) and current.measurements:
+            current.design_writes += 1
         if name == "0x1010.1":
             current.saved = True
-        if name == "stream.enable":
-            if raw == 1:
-                stream_open = {
-                    "open_pos": t.request_pos,
-                    "settings": dict(state),
-                    "stream_start": None,
-                    "start_tick": None,
-                    "target": None,
-                }
-            elif stream_open is not None:
-                window = stream_positions[
-                    (stream_positions > stream_open["open_pos"]) & (stream_positions < t.end_pos)
-                ]
-                if stream_open["stream_start"] is not None and window.size:
-                    current.measurements.append(
-                        Measurement(
-                            stream_start=stream_open["stream_start"],
-                            frames=frames.data[window],
-                            settings=stream_open["settings"],
-                            start_tick=stream_open["start_tick"],
-                            target_velocity=stream_open["target"],
-                            position=t.end_pos,
-                        )
-                    )
-                stream_open = None
-        elif name == "0x60FF" and stream_open is not None and stream_open["target"] is None:
-            stream_open["target"] = velocity_from_bus(int(raw))
-    return sessions
+        if (t.index, t.subindex) == STREAM_ENABLE and w is not None:
+            if raw == 1 and not w["confirmed"]:
+                w["confirmed"] = True
+                w["settings"] = dict(state)
+            elif raw == 0:
+                self._close_window(t)
+        elif name == "0x60FF" and w is not None and w["confirmed"] and w["target"] is None:
+            w["target"] = velocity_from_bus(int(raw))
+
+    def _close_window(self, t: Transfer) -> None:
+        w, self.window = self.window, None
+        if w is None or not w["confirmed"] or w["stream_start"] is None or not w["kept"]:
+            return
+        frames = np.concatenate(w["frames"]) if len(w["frames"]) > 1 else w["frames"][0]
+        if w["start_tick"] is not None:  # a PRBS measurement: later gain and filter writes are the design's
+            self.current.design_writes = 0
+        self.current.measurements.append(
+            Measurement(
+                stream_start=w["stream_start"],
+                frames=frames,
+                settings=w["settings"],
+                start_tick=w["start_tick"],
+                target_velocity=w["target"],
+                position=t.end_pos,
+                line=w["line"],
+                end_reason=w["end_reason"],
+                overflow=w["overflow"],
+            )
+        )
+
+    def _end(self) -> None:
+        self.finished.append(self.current)
+        self.current = None
+        self.window = None
+
+    def _cut(self, what: str) -> None:
+        current = self.current
+        if self.window is not None and self.window["confirmed"]:
+            current.missing.append(
+                f"the end of the measurement whose stream was enabled on line {self.window['line']}"
+            )
+        if self.decoder.pending is not None:
+            p = self.decoder.pending
+            current.missing.append(
+                f"the answer to the SDO {p.kind} of 0x{p.index:04X}.{p.sub} on line {p.line}"
+            )
+        current.missing.append(what)
+        self._end()
+
+    def finish(self) -> None:
+        if self.current is not None:
+            self._cut("its commit or abort (the log ends first)")
 
 
-def _spec(settings: dict) -> ExcitationSpec:
-    return ExcitationSpec(
-        kind=str(settings["excitation.kind"]),
-        amplitude=float(settings["excitation.amplitude"]),
-        prbs_bits=int(settings["excitation.prbs_bits"]),
-        prbs_divider=int(settings["excitation.prbs_divider"]),
-    )
+class LogReplay:
+    """Walks a log's frames in order, chunk by chunk, and hands over each session when it ends.
+
+    Memory: the chunk, and the open session's measurement windows (each at most MAX_WINDOW_FRAMES).
+
+    Parameters
+    ----------
+    node_id : int, optional
+        Only this node's sessions (default: every node that SDO traffic shows).
+    names : ObjectNames, optional
+    """
+
+    def __init__(self, node_id: int | None = None, names: ObjectNames | None = None) -> None:
+        self.node_id = node_id
+        self.names = names or ObjectNames()
+        self.trackers: dict[int, _NodeTracker] = {}
+        self.frames = 0
+        self.foreign_frames = 0  # frames of no node's session traffic (other senders, non-CANopen)
+        self._position = 0
+
+    def feed(self, frames: Frames) -> list[SessionLog]:
+        """The next chunk of the log; returns the sessions that ended in it."""
+        n = len(frames)
+        base = self._position
+        self._position += n
+        self.frames += n
+        ids = np.asarray(frames.arbitration_id)
+        usable = np.asarray(frames.valid) & (np.asarray(frames.dlc) == 8)
+        sdo = usable & (
+            ((ids > SDO_RESPONSE) & (ids <= SDO_RESPONSE + 127))
+            | ((ids > SDO_REQUEST) & (ids <= SDO_REQUEST + 127))
+        )
+        if self.node_id is not None:
+            sdo &= (ids & 0x7F) == self.node_id
+        stream = usable & (ids > COB_VELOCITY_STREAM) & (ids <= COB_VELOCITY_STREAM + 127)
+        lines = frames.line if frames.line is not None else np.arange(base + 1, base + n + 1)
+        cursor: dict[int, int] = {}  # per node: chunk index from which its stream frames are still to collect
+        stream_rows: dict[int, np.ndarray] = {}
+
+        def rows_of(node: int) -> np.ndarray:
+            if node not in stream_rows:
+                stream_rows[node] = np.flatnonzero(stream & (ids == COB_VELOCITY_STREAM + node))
+            return stream_rows[node]
+
+        def flush(tracker: _NodeTracker, upto: int) -> None:
+            if tracker.window is None:
+                cursor[tracker.node_id] = upto
+                return
+            rows = rows_of(tracker.node_id)
+            start = max(cursor.get(tracker.node_id, 0), tracker.window["open_pos"] - base + 1)
+            lo, hi = np.searchsorted(rows, [start, upto])
+            tracker.collect(frames.data[rows[lo:hi]])
+            cursor[tracker.node_id] = upto
+
+        data = frames.data
+        for row in np.flatnonzero(sdo).tolist():
+            node = int(ids[row]) & 0x7F
+            tracker = self.trackers.get(node)
+            if tracker is None:
+                tracker = self.trackers[node] = _NodeTracker(node, self.names)
+            flush(tracker, row)
+            tracker.sdo(base + row, int(lines[row]), int(ids[row]) > SDO_REQUEST, data[row].tobytes())
+        for tracker in self.trackers.values():
+            flush(tracker, n)
+        self.foreign_frames += self._foreign(frames)
+        done = []
+        for tracker in self.trackers.values():
+            done += tracker.finished
+            del tracker.finished[:]
+        return done
+
+    def finish(self) -> list[SessionLog]:
+        """The end of the log: the sessions still open, incomplete."""
+        done = []
+        for tracker in self.trackers.values():
+            tracker.finish()
+            done += tracker.finished
+            del tracker.finished[:]
+        return done
+
+    def _foreign(self, frames: Frames) -> int:
+        ids = np.asarray(frames.arbitration_id)[np.asarray(frames.valid)]
+        nodes = np.array(sorted(self.trackers), dtype=np.int64)
+        own = (ids == 0) | (np.isin(ids & 0x7F, nodes) & np.isin(ids >> 7, _OWN_FUNCTIONS))
+        hosts = [0x700 + t.host_id for t in self.trackers.values() if t.host_id]
+        if hosts:
+            own |= np.isin(ids, hosts)
+        return int(len(frames) - ids.size + np.count_nonzero(~own))
+
+
+# ------------------------------------------------------------------------------------ stream windows
+TRACK_TICKS = 256
+"""A stream frame within this many ticks of the last trusted one continues the track (a jump farther
+is trusted when the next frame continues from it: lost frames; else it is an outlier)."""
+
+
+@dataclass(frozen=True)
+class WindowRepair:
+    """What ordering a window's stream frames changed."""
+
+    reordered: int = 0  # frames moved to their tick's place
+    duplicates: int = 0  # exact repeats of a frame present, dropped
+    left_out: int = 0  # frames left out (another frame holds their tick, or before the stream started)
+    unordered: int = 0  # frames sharing a tick with a different in-track frame: the window kept log order
+
+    def text(self) -> str:
+        parts = []
+        if self.reordered:
+            parts.append(f"{self.reordered} stream frames put back in tick order")
+        if self.duplicates:
+            parts.append(f"{self.duplicates} duplicate stream frames dropped")
+        if self.left_out:
+            parts.append(f"{self.left_out} stream frames left out (their tick is another frame's)")
+        if self.unordered:
+            parts.append(
+                f"{self.unordered} stream frames share a tick with a different frame: the window is taken "
+                "in log order, as the live capture would"
+            )
+        return ", ".join(parts)
+
+
+def _counters(frames: np.ndarray) -> np.ndarray:
+    return (frames[:, 0].astype(np.int64) | (frames[:, 1].astype(np.int64) << 8)) & (COUNTER_MODULO - 1)
+
+
+def _live_kept(counter: list[int]) -> list[int]:
+    """Indices of the frames the live capture keeps from this arrival order (``CounterProgression``)."""
+    progression = CounterProgression()
+    kept: list[int] = []
+    held: int | None = None
+    for i, c in enumerate(counter):
+        held_accepted, accepted = progression.offer(c)
+        if held_accepted:
+            kept.append(held)
+        held = i if progression.holding else None
+        if accepted:
+            kept.append(i)
+    return kept
+
+
+def _resolve_ticks(counter: list[int], stream_start: int) -> tuple[np.ndarray, np.ndarray]:
+    """Each frame's absolute tick (the one nearest the last trusted frame's that agrees with its
+    counter) and whether it is trusted as in the track (``TRACK_TICKS``)."""
+    n = len(counter)
+    ticks = np.empty(n, dtype=np.int64)
+    trusted = np.zeros(n, dtype=bool)
+    reference = stream_start - 1
+    for i, c in enumerate(counter):
+        tick = _nearest_agreeing(reference, c)
+        ticks[i] = tick
+        continues = abs(tick - reference) <= TRACK_TICKS
+        if not continues and i + 1 < n:  # a jump: trusted when the next frame continues from it
+            continues = abs(_nearest_agreeing(tick, counter[i + 1]) - tick) <= TRACK_TICKS
+        if continues:
+            reference = tick
+            trusted[i] = True
+    return ticks, trusted
+
+
+def _moved(order: list[int]) -> int:
+    """Frames out of place: the count minus the longest increasing run of log positions in `order`."""
+    from bisect import bisect_left
+
+    tails: list[int] = []
+    for position in order:
+        k = bisect_left(tails, position)
+        if k == len(tails):
+            tails.append(position)
+        else:
+            tails[k] = position
+    return len(order) - len(tails)
+
+
+def order_window(frames: np.ndarray, stream_start: int) -> tuple[np.ndarray, WindowRepair]:
+    """A window's stream frames as the live capture kept them, with displaced frames put back.
+
+    The live capture keeps, in arrival order, the frames that continue the counter's progression
+    (``capture.CounterProgression``); a drive sends in tick order, so arrival order is tick order. A
+    window whose counters advance by one from `stream_start` (the stream's first tick) is taken as it
+    is. Otherwise each frame's tick is resolved along the track (``_resolve_ticks``), the frames are
+    put in tick order, an exact repeat of a frame is dropped, a frame sharing its tick with a
+    different in-track frame or lying before the stream's start is left out, and the live rule is
+    applied to the result. When two different in-track frames share a tick the order cannot be told:
+    the window is taken in log order, as the live capture would have taken it.
+    """
+    n = frames.shape[0]
+    counter = _counters(frames)
+    if n == 0 or (
+        counter[0] == stream_start % COUNTER_MODULO and np.all(np.diff(counter) % COUNTER_MODULO == 1)
+    ):
+        return frames, WindowRepair()
+    counters = counter.tolist()
+    ticks, trusted = _resolve_ticks(counters, stream_start)
+    order = np.lexsort((np.arange(n), ticks)).tolist()
+    chosen: list[int] = []
+    duplicates = left_out = unordered = 0
+    k = 0
+    while k < n:
+        tick = int(ticks[order[k]])
+        group = [order[k]]
+        k += 1
+        while k < n and int(ticks[order[k]]) == tick:
+            group.append(order[k])
+            k += 1
+        if tick < stream_start:
+            left_out += len(group)
+            continue
+        distinct: list[int] = []
+        for row in group:
+            if any(np.array_equal(frames[row], frames[d]) for d in distinct):
+                duplicates += 1
+            else:
+                distinct.append(row)
+        if len(distinct) > 1:
+            in_track = [row for row in distinct if trusted[row]]
+            if len(in_track) > 1:
+                unordered += len(distinct)
+            left_out += len(distinct) - 1
+            distinct = in_track[:1] or distinct[:1]
+        chosen.append(distinct[0])
+    if unordered:
+        kept = _live_kept(counters)
+        return frames[kept], WindowRepair(unordered=unordered)
+    kept = [chosen[i] for i in _live_kept([counters[row] for row in chosen])]
+    left_out += len(chosen) - len(kept)
+    return frames[kept], WindowRepair(_moved(kept), duplicates, left_out)
+
+
+# ------------------------------------------------------------------------------------- the analysis
+def _spec(settings: dict, line: int) -> ExcitationSpec:
+    try:
+        return ExcitationSpec(
+            kind=str(settings["excitation.kind"]),
+            amplitude=float(settings["excitation.amplitude"]),
+            prbs_bits=int(settings["excitation.prbs_bits"]),
+            prbs_divider=int(settings["excitation.prbs_divider"]),
+        )
+    except KeyError as missing:
+        raise ReplayError(
+            f"the measurement whose stream was enabled on line {line}: the log holds no value of {missing}"
+        ) from None
 
 
 def _identity(reads: dict) -> dict:
@@ -366,43 +834,143 @@ def _filters_off(settings: dict) -> bool:
     return all(settings.get(f"filter{slot}.type", "off") == "off" for slot in range(1, 5))
 
 
+def _design_differs(settings: dict, design: PIDesign) -> str | None:
+    """What of `design` the drive did not hold at a verification (REAL32 compare), or None."""
+    expected: dict[str, object] = {"velocity_loop.Kp": design.Kp, "velocity_loop.Tn": design.Tn}
+    for slot in range(1, 5):
+        spec = design.filters[slot - 1] if slot <= len(design.filters) else FilterSpec()
+        expected[f"filter{slot}.type"] = spec.type
+        for name in FILTER_FIELDS:
+            expected[f"filter{slot}.{name}"] = getattr(spec, name)
+    for name, value in expected.items():
+        held = settings.get(name)
+        if isinstance(value, str):
+            same = held == value
+        else:
+            same = held is not None and np.float32(value) == np.float32(held)
+        if not same:
+            shown = f"{value:.6g}" if isinstance(value, float) else value
+            held_text = "nothing" if held is None else (f"{held:.6g}" if isinstance(held, float) else held)
+            return f"{name} {shown} (the session wrote {held_text})"
+    return None
+
+
+@dataclass
+class _Captured:
+    measurement: Measurement
+    capture: Capture | None  # None: the excitation ended early
+    repair: WindowRepair
+    skipped: str | None = None  # why the live session did not use it
+
+
+def _captures(session: SessionLog, prbs: list[Measurement], max_lost_share: float) -> list[_Captured]:
+    """Each PRBS window decoded as the live capture kept it, and which ones the live session used."""
+    node = session.node_id
+    out: list[_Captured] = []
+    for m in prbs:
+        if m.overflow:
+            raise ReplayError(
+                f"node {node}: the stream enabled on line {m.line} ran for more than {MAX_WINDOW_FRAMES} "
+                "frames: "
+                "no measurement of a session is that long"
+            )
+        frames, repair = order_window(m.frames, m.stream_start)
+        capture = None
+        if not m.ended_early:
+            if not frames.shape[0]:
+                raise ReplayError(f"node {node}: the measurement on line {m.line} holds no stream frame")
+            capture = capture_from_frames(frames, m.stream_start, m.start_tick, _spec(m.settings, m.line))
+        out.append(_Captured(m, capture, repair))
+    for k, entry in enumerate(out):
+        m, c = entry.measurement, entry.capture
+        repeated = k + 1 < len(out) and out[k + 1].measurement.same_settings(m)
+        if c is None:
+            entry.skipped = f"the excitation ended early ({m.end_reason})"
+            continue
+        if repeated:
+            entry.skipped = "measured again with the same settings (as the live session did after a loss)"
+            continue
+        if lost_too_much(c, max_lost_share):
+            tries = 1
+            while k - tries >= 0 and out[k - tries].measurement.same_settings(m):
+                tries += 1
+            share = f"{100 * c.lost / c.expected:.1f} %, more than {100 * max_lost_share:g} %"
+            lost = f"{c.lost} of {c.expected} samples lost ({share})"
+            if tries > MEASUREMENT_RETRIES and k == len(out) - 1 and session.outcome_command == SESSION_ABORT:
+                raise ReplayError(
+                    f"node {node}: the measurement on line {m.line}: {lost} in {tries} tries; the session "
+                    "gave up and was rolled back"
+                )
+            raise ReplayError(
+                f"node {node}: the measurement on line {m.line}: {lost}, and the log shows no repeat: "
+                "the live session measures again after such a loss, so these frames are not what it received"
+            )
+    return out
+
+
 def replay_session(
     session: SessionLog, peaking_db: float = 1.0, max_lost_share: float = 0.05, strategy: str = "paper"
 ) -> dict:
     """Re-run a session's analysis from its log with the session's `strategy` and target (they do not
-    travel over the bus); returns a report like the live one."""
+    travel over the bus); returns a report like the live one, or raises ``ReplayError`` saying why the
+    log does not show the session as it ran (``NotATuningSession`` when it holds no tuning at all)."""
+    node = session.node_id
+    where = f"node {node}: the session opened on line {session.line}"
+    if session.missing:
+        raise ReplayError(f"{where} is incomplete: the log lacks {'; '.join(session.missing)}")
+    if session.sdo_problem_count:
+        shown = "; ".join(f"line {line}: {text}" for line, text in session.sdo_problems[:3])
+        raise ReplayError(
+            f"{where}: {session.sdo_problem_count} SDO frames out of order or missing ({shown}): the "
+            "session's settings are not certain"
+        )
     if session.kp_measure is None:
-        raise ReplayError(f"node {session.node_id}: the session never set a measuring gain")
+        raise NotATuningSession(f"{where} never set a measuring gain: no tuning to replay")
     prbs = [m for m in session.measurements if m.start_tick is not None]
     if not prbs:
-        raise ReplayError(f"node {session.node_id}: the session holds no measurement")
-    captures: list[tuple[Measurement, Capture]] = []
+        raise NotATuningSession(f"{where} holds no measurement")
+    try:
+        return _replay(session, prbs, peaking_db, max_lost_share, strategy)
+    except ReplayError:
+        raise
+    except (ValueError, KeyError, TypeError, ArithmeticError, IndexError) as error:
+        raise ReplayError(
+            f"{where}: the analysis failed on the log's data: {type(error).__name__}: {error}"
+        ) from None
+
+
+def _replay(session: SessionLog, prbs: list[Measurement], peaking_db, max_lost_share, strategy) -> dict:
+    node = session.node_id
+    captured = _captures(session, prbs, max_lost_share)
     messages: list[str] = []
-    for m in prbs:
-        capture = capture_from_frames(m.frames, m.stream_start, m.start_tick, _spec(m.settings))
-        share = capture.lost / capture.expected if capture.expected else 1.0
-        session.lost_frames[m.position] = (capture.lost, share)
-        captures.append((m, capture))
+    for entry in captured:
+        m = entry.measurement
+        if entry.repair.text():
+            messages.append(f"replay: measurement on line {m.line}: {entry.repair.text()}")
+        if entry.skipped:
+            messages.append(f"replay: measurement on line {m.line} skipped: {entry.skipped}")
+    if session.sdo_duplicates:
+        messages.append(f"replay: {session.sdo_duplicates} repeated SDO frames dropped (copies or retries)")
+    used = [e for e in captured if e.skipped is None or e.capture is None]
     # the open-loop measurement: the last one with the measuring gain, integral and filters off
     open_loop = [
-        (m, c)
-        for m, c in captures
-        if float(m.settings.get("velocity_loop.Tn", 1.0)) == 0.0
-        and _filters_off(m.settings)
-        and float(m.settings["velocity_loop.Kp"]) == session.kp_measure
+        k
+        for k, e in enumerate(used)
+        if e.capture is not None
+        and e.skipped is None
+        and float(e.measurement.settings.get("velocity_loop.Tn", 1.0)) == 0.0
+        and _filters_off(e.measurement.settings)
+        and float(e.measurement.settings.get("velocity_loop.Kp", float("nan"))) == session.kp_measure
     ]
     if not open_loop:
-        raise ReplayError(f"node {session.node_id}: no open-loop measurement (integral and filters off)")
-    m_open, c_open = open_loop[-1]
-    verifications = [(m, c) for m, c in captures if captures.index((m, c)) > captures.index((m_open, c_open))]
-    for m, c in [(m_open, c_open), *verifications]:
-        if c.lost > max_lost_share * c.expected:
-            messages.append(f"measurement at tick {m.start_tick}: {c.lost} of {c.expected} samples lost")
+        raise NotATuningSession(f"node {node}: no open-loop measurement (integral and filters off)")
+    m_open, c_open = used[open_loop[-1]].measurement, used[open_loop[-1]].capture
+    verifications = used[open_loop[-1] + 1 :]
     motor = MotorData.from_parameters(session.reads)
     measurement = estimate(c_open)
     plan = plan_tuning(measurement, session.kp_measure, motor, peaking_db, session.backup, strategy)
     report = build_report_skeleton(
-        node_id=session.node_id,
+        node_id=node,
         plant=None,
         identity=_identity(session.reads),
         peaking_db=peaking_db,
@@ -417,8 +985,22 @@ def replay_session(
     result = plan.result
     set_report_result(report, result)
     steps = [m for m in session.measurements if m.start_tick is None and m.target_velocity]
-    verdict = None
-    for i, (m, c) in enumerate(verifications):
+    accepted = False
+    for i, entry in enumerate(verifications):
+        m, c = entry.measurement, entry.capture
+        differs = _design_differs(m.settings, result)
+        if differs:
+            raise ReplayError(
+                f"node {node}: the design replayed from the log is not what the session wrote before "
+                f"verification {i + 1} (line {m.line}): {differs}"
+            )
+        last = i == len(verifications) - 1
+        if c is None:
+            messages.append(
+                f"verification {i + 1}: the excitation ended early ({m.end_reason}); backing off by 1 dB"
+            )
+            result = back_off(plan, result)
+            continue
         verified = estimate(c)
         verdict = judge_verification(
             verified, peaking_db, integrators(float(m.settings.get("velocity_loop.Tn", 0.0)))
@@ -427,30 +1009,83 @@ def replay_session(
         step = None
         if later_steps:
             s = later_steps[0]
-            step = step_from_frames(s.frames, s.stream_start, s.target_velocity, round(STEP_SETTLE_S / TS_V))
+            step_frames, _ = order_window(s.frames, s.stream_start)
+            step = step_from_frames(
+                step_frames, s.stream_start, s.target_velocity, round(STEP_SETTLE_S / TS_V)
+            )
         set_report_result(report, result, verdict, verified, step)
         if verdict.accepted:
+            if not last:
+                raise ReplayError(
+                    f"node {node}: the replay accepts verification {i + 1} ({verdict.message}) but the "
+                    "session measured again: the log's measurement is not the one the session judged"
+                )
+            accepted = True
             break
         messages.append(f"verification {i + 1}: {verdict.message}; backing off Kp by 1 dB")
         result = back_off(plan, result)
+    checked = [
+        "the session is complete",
+        f"every measurement used lost at most {100 * max_lost_share:g} % of its samples",
+    ]
+    if accepted and session.outcome_command != SESSION_COMMIT:
+        raise ReplayError(
+            f"node {node}: the replay accepts the last verification, but the session was not committed"
+        )
     if session.outcome_command == SESSION_COMMIT:
+        if not accepted:
+            raise ReplayError(
+                f"node {node}: the session committed, but the replay does not accept its last verification"
+                + (f" ({verdict.message})" if verifications and verifications[-1].capture is not None else "")
+            )
         outcome = "tuned"
-    elif verifications:
+    elif verifications or session.design_writes:
         outcome = "rolled_back"
     else:
         outcome = "dry_run"
+    if verifications:
+        checked.append("the design equals what the session wrote before each verification (Kp, Tn, filters)")
+        checked.append("the verdicts agree with what the session did next")
+    else:
+        checked.append(
+            "nothing was verified in the session, so the design is not checked against the drive's values"
+        )
     report["outcome"] = outcome
-    report["messages"] = [*plan.notes, *messages]
+    report["messages"] = [*plan.notes, *messages, f"replay checked: {'; '.join(checked)}"]
     report["replay"] = {
         "measurements": [
             {
-                "start_tick": m.start_tick,
-                "samples": int(c.tick.size),
-                "lost": int(c.lost),
-                "lost_share": float(c.lost / c.expected) if c.expected else None,
+                "line": e.measurement.line,
+                "start_tick": e.measurement.start_tick,
+                "samples": int(e.capture.tick.size) if e.capture is not None else 0,
+                "lost": int(e.capture.lost) if e.capture is not None else 0,
+                "lost_share": float(e.capture.lost / e.capture.expected)
+                if e.capture is not None and e.capture.expected
+                else None,
+                "skipped": e.skipped,
+                "reordered": e.repair.reordered,
+                "duplicates_dropped": e.repair.duplicates,
+                "left_out": e.repair.left_out,
             }
-            for m, c in captures
+            for e in captured
         ],
         "saved": session.saved,
+        "host_id": session.host_id,
+        "sdo_duplicates_dropped": session.sdo_duplicates,
+        "session_line": session.line,
     }
     return report
+
+
+def replay_sessions(
+    sessions: Iterable[SessionLog],
+    peaking_db: float = 1.0,
+    strategy: str = "paper",
+    max_lost_share: float = 0.05,
+) -> Iterator[tuple[SessionLog, dict | None, ReplayError | None]]:
+    """Each session with its report, or the reason it cannot be replayed."""
+    for session in sessions:
+        try:
+            yield session, replay_session(session, peaking_db, max_lost_share, strategy), None
+        except ReplayError as error:
+            yield session, None, error

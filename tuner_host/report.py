@@ -18,6 +18,7 @@ import html
 import json
 import logging
 import math
+import os
 from collections.abc import Mapping, Sequence
 from pathlib import Path
 from typing import Any
@@ -865,12 +866,28 @@ def write_html(report: dict, plots: dict[str, Path], path: Path) -> None:
     Path(path).write_text(doc, encoding="utf-8")
 
 
+def write_text_atomic(path: Path, text: str) -> None:
+    """Write `text` to `path` through a temporary file and a rename: a full disk leaves the old file
+    (or none), never a truncated one."""
+    path = Path(path)
+    temporary = path.with_name(f".{path.name}.tmp")
+    try:
+        temporary.write_text(text, encoding="utf-8")
+        os.replace(temporary, path)
+    except OSError as error:
+        temporary.unlink(missing_ok=True)
+        raise OSError(error.errno, error.strerror, str(path)) from error  # the file meant, not the temp
+    except BaseException:
+        temporary.unlink(missing_ok=True)
+        raise
+
+
 def write_report(report: dict, out_dir: Path) -> dict[str, Path]:
     """Write report.json, the PNGs and report.html into ``out_dir``; returns {"json", "html", plot names}."""
     out_dir = Path(out_dir)
     out_dir.mkdir(parents=True, exist_ok=True)
     json_path = out_dir / "report.json"
-    json_path.write_text(json.dumps(to_json_safe(report), indent=1, allow_nan=False) + "\n", encoding="utf-8")
+    write_text_atomic(json_path, json.dumps(to_json_safe(report), indent=1, allow_nan=False) + "\n")
     plots = write_plots(report, out_dir)
     html_path = out_dir / "report.html"
     write_html(report, plots, html_path)

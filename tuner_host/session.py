@@ -2,8 +2,10 @@
 
 ``TuningSession.run()`` does, against one node:
 
-1. connect: find the node, check its identity, start the host heartbeat and arm the drive's watchdog,
-   open a commissioning session (the drive snapshots its parameters), back up every tunable parameter;
+1. connect: find the node, check its identity; refuse a drive in another host's session or with latched
+   faults (unless told to clear them) without touching it; take a free host node id, arm the drive's
+   watchdog on it, start the host heartbeat, open a commissioning session (the drive snapshots its
+   parameters), back up every tunable parameter;
 2. measure the open loop: filters off, integral off, a measuring Kp from the motor data, PRBS at the
    velocity command auto-ranged from small upward until the coherence is good while current and
    velocity stay within limits; L = V/E by the excitation-instrument estimator; G = L / (C F);
@@ -15,14 +17,19 @@
 6. verify: measure the new open and closed loop and a small velocity step; back off or roll back when
    the measured peaking exceeds the target by more than 0.5 dB or the loop looks unstable;
 7. commit (and ``save``), or on any failure, timeout, fault or Ctrl-C: restore the backup and leave
-   the drive disabled and not exciting.
+   the drive disabled and not exciting (read back before the message says so).
+
+A write error of the report folder (a full disk) never stops the host's threads: the session log stops
+and the session rolls back (or, after the commit, says that the new tuning is in the drive).
 """
 
 from __future__ import annotations
 
 import contextlib
+import errno
 import json
 import math
+import threading
 import time
 from collections.abc import Callable
 from dataclasses import dataclass, field
@@ -38,11 +45,12 @@ from drive_emulator.model import filter_chain_response
 from drive_emulator.timing import TS_V
 
 from .capture import StreamCapture
-from .client import DriveClient, DriveError, wait_until
+from .client import DriveClient, DriveError, DriveState, wait_until
 from .fit import MotorData
 from .frf import LoopMeasurement
 from .pi_design import PIDesign, predict
 from .procedure import (
+    MEASUREMENT_RETRIES,
     N_FILTER_SLOTS,
     REPORT_SCHEMA,
     STEP_SETTLE_S,
@@ -56,12 +64,14 @@ from .procedure import (
     estimate,
     judge_verification,
     looks_stable,
+    lost_too_much,
     nonlinearity_check,
     plan_tuning,
     resolution_bits,
     set_report_result,
     step_from_frames,
 )
+from .report import write_text_atomic
 from .stability import integrators
 
 # excitation amplitudes exactly representable in REAL32, so host and drive agree
@@ -124,6 +134,9 @@ class TuneOptions:
         The measuring Kp makes the motor-only loop cross 0 dB here (low: stable with margin).
     strategy : str
         ``paper`` (default), ``optimal`` or ``inertia`` (``procedure.STRATEGIES``).
+    clear_faults : bool
+        Clear the drive's latched faults (CiA 402 fault reset) before tuning; without it a faulted
+        drive is refused.
     """
 
     peaking_db: float = 1.0
@@ -140,6 +153,7 @@ class TuneOptions:
     plant_name: str | None = None
     measure_only: bool = False
     strategy: str = "paper"
+    clear_faults: bool = False
 
 
 Progress = Callable[[str, float], None]
@@ -165,6 +179,58 @@ def _filter_params(slot: int, spec: FilterSpec) -> dict[str, object]:
     values: dict[str, object] = {f"filter{slot}.{name}": float(getattr(spec, name)) for name in FILTER_FIELDS}
     values[f"filter{slot}.type"] = spec.type
     return values
+
+
+class SessionLog(can.Listener):
+    """The session's CAN traffic as a candump -L log (python-can's writer for .log files).
+
+    It runs on the network's receive thread, where an exception would stop every listener (the SDO
+    answers, the capture): a write error (a full disk, a read-only folder) stops the log instead and
+    is kept in ``error`` for the session to act on.
+    """
+
+    def __init__(self, path: Path) -> None:
+        self.path = path
+        self._writer = can.Logger(str(path))
+        self._lock = threading.Lock()  # the receive thread writes, the session's thread stops
+        self._open = True
+        self.error: OSError | None = None
+
+    def on_message_received(self, msg: can.Message) -> None:
+        with self._lock:
+            if not self._open:
+                return
+            try:
+                self._writer.on_message_received(msg)
+            except OSError as error:
+                self.error = error
+                self._close()
+
+    def stop(self) -> None:
+        """Flush and close (a full disk may only show here); once."""
+        with self._lock:
+            self._close()
+
+    def _close(self) -> None:
+        if not self._open:
+            return
+        self._open = False
+        try:
+            self._writer.stop()
+        except OSError as error:
+            self.error = self.error or error
+
+    def check(self) -> None:
+        """Raise the write error, if any, as a TuningError naming the file."""
+        if self.error is not None:
+            raise TuningError(write_error_text(self.error, self.path))
+
+
+def write_error_text(error: OSError, path: Path | str | None = None) -> str:
+    """``cannot write FILE: No space left on device``: the file and the system's reason."""
+    name = error.filename or path
+    reason = error.strerror or errno.errorcode.get(error.errno or 0) or str(error)
+    return f"cannot write {name}: {reason}"
 
 
 class TuningSession:
@@ -198,11 +264,14 @@ class TuningSession:
         self.state = SessionState()
         self.capture = StreamCapture(client.node_id)
         self._session_open = False
+        self._watchdog_armed = False
+        self._log: SessionLog | None = None
         self._wall_start = 0.0
         self._tick_start = 0
         self._drive_ticks_used = 0
         self._report: dict | None = None
         self._committed = False
+        self._saved = False
         self._motor: MotorData | None = None  # the drive's motor data, read once at connect
 
     @property
@@ -215,34 +284,53 @@ class TuningSession:
         """Run the whole session; return the report dictionary (also written to `report_dir`)."""
         self._wall_start = time.monotonic()
         self.network.notifier.add_listener(self.capture)
-        log = None
-        if self.report_dir is not None:
-            # the session's CAN traffic as a candump -L log (python-can's writer for .log files)
-            self.report_dir.mkdir(parents=True, exist_ok=True)
-            log = can.Logger(str(self.report_dir / "session.log"))
-            self.network.notifier.add_listener(log)
         try:
+            if self.report_dir is not None:
+                self.report_dir.mkdir(parents=True, exist_ok=True)
+                self._log = SessionLog(self.report_dir / "session.log")
+                self.network.notifier.add_listener(self._log)
             report = self._run()
+            self._stop_log()
+            self._check_log()  # the log's last lines may fail only when it is flushed
         except BaseException as error:
             restored = self._rollback()
+            self._stop_log()  # after the rollback: the log shows it
+            text = write_error_text(error) if isinstance(error, OSError) else str(error)
             if self._report is not None:  # a report of what was measured and why it was rolled back
-                self._report["outcome"] = "rolled_back"
-                self.state.messages.append(f"rolled back: {error}; {restored}")
+                if not self._committed:
+                    self._report["outcome"] = "rolled_back"
+                self.state.messages.append(
+                    f"{'stopped' if self._committed else 'rolled back'}: {text}; {restored}"
+                )
                 with contextlib.suppress(Exception):
                     self._complete(self._report)
             if isinstance(
-                error, TuningError | DriveError | canopen.SdoCommunicationError | canopen.SdoAbortedError
+                error,
+                TuningError
+                | DriveError
+                | OSError
+                | can.CanError
+                | canopen.SdoCommunicationError
+                | canopen.SdoAbortedError,
             ):
-                raise TuningError(f"{error}; {restored}") from error
+                raise TuningError(f"{text}; {restored}") from error
             if isinstance(error, KeyboardInterrupt):
                 raise TuningError(f"interrupted; {restored}") from error
             raise
         finally:
             self.network.notifier.remove_listener(self.capture)
-            if log is not None:
-                self.network.notifier.remove_listener(log)
-                log.stop()
+            self._stop_log()
         return report
+
+    def _stop_log(self) -> None:
+        if self._log is not None:
+            with contextlib.suppress(ValueError):  # already removed
+                self.network.notifier.remove_listener(self._log)
+            self._log.stop()
+
+    def _check_log(self) -> None:
+        if self._log is not None:
+            self._log.check()
 
     def _run(self) -> dict:
         c, o = self.client, self.options
@@ -250,11 +338,25 @@ class TuningSession:
         self.progress("connect", 0.0)
         c.wait_for_node()
         identity = c.check_identity()
+        c.check_no_session()  # nothing is written before these checks
+        self._clear_or_refuse_faults()
+        given = c.host_node_id is not None
+        host_id = c.ensure_host_id()
+        self.state.messages.append(
+            f"host node id 0x{host_id:02X} ({'given' if given else 'chosen: no heartbeat of it on the bus'})"
+        )
         c.arm_watchdog(o.watchdog_ms)  # then the heartbeat: the drive's watchdog starts with its first beat
+        self._watchdog_armed = True
         c.start_heartbeat(0.05)
         c.set_operational()
         c.open_session()
         self._session_open = True
+        owner = c.session_owner()
+        if owner is not None and owner != host_id:
+            raise TuningError(
+                f"node {c.node_id}'s session opened for host 0x{owner:02X}, not this tuner's "
+                f"0x{host_id:02X}: another tuner re-pointed the watchdog meanwhile"
+            )
         self.state.backup = c.read_all()
         self._tick_start = c.status().tick
         motor = self._motor = c.motor_data()
@@ -345,13 +447,37 @@ class TuningSession:
                 f"after {attempts} attempts"
             )
         report["outcome"] = "tuned"
+        self._check_log()  # a session without its log is not committed
         self._finish(commit=True)
+        self.state.messages.append("the new tuning is committed in the drive")
         if o.save:
             c.save()
+            self._saved = True
             self.state.messages.append("parameters stored in the drive (0x1010)")
         report["after_params"] = c.read_all()
         self._write_json("params_after.json", report["after_params"])
         return self._complete(report)
+
+    # ------------------------------------------------------------------ connect
+    def _clear_or_refuse_faults(self) -> None:
+        """A drive with latched faults is refused unless `clear_faults`: then the CiA 402 fault reset."""
+        c = self.client
+        status = c.status()
+        if status.state != "fault" and not status.faults:
+            return
+        found = fault_text(status, c.error_code())
+        if not self.options.clear_faults:
+            raise TuningError(
+                f"node {c.node_id} has latched faults ({found}); clear them with `servo-tune reset` "
+                "or tune with --clear-faults"
+            )
+        after = c.clear_faults()
+        if after.state == "fault" or after.faults:
+            raise TuningError(
+                f"node {c.node_id}'s faults did not clear ({fault_text(after, c.error_code())}; "
+                f"before: {found})"
+            )
+        self.state.messages.append(f"faults cleared by the CiA 402 fault reset: {found}")
 
     # ------------------------------------------------------------------ measurement
     def _measure_present(self, identity: dict, motor) -> dict:
@@ -417,7 +543,30 @@ class TuningSession:
         self, name: str, amplitude: float, bits: int, periods: int, velocity_offset: float | None = None
     ) -> Capture:
         """Run at least `periods` + 1 PRBS periods at the velocity command and capture the stream
-        (at the session's velocity offset unless `velocity_offset` is given)."""
+        (at the session's velocity offset unless `velocity_offset` is given). A capture that lost too
+        many samples is measured again with the same settings (``procedure.MEASUREMENT_RETRIES``)."""
+        o = self.options
+        tries = 1 + MEASUREMENT_RETRIES
+        for attempt in range(1, tries + 1):
+            capture = self._capture_once(amplitude, bits, periods, velocity_offset)
+            if not lost_too_much(capture, o.max_lost_share):
+                self.state.captures[name] = capture
+                return capture
+            share = f"{100 * capture.lost / capture.expected:.1f} %"
+            if attempt < tries:
+                self.state.messages.append(
+                    f"measurement {name} lost {capture.lost} of {capture.expected} samples ({share}); "
+                    f"measuring again (try {attempt + 1} of {tries})"
+                )
+        raise TuningError(
+            f"lost samples: {capture.lost} of {capture.expected} ({share}, more than "
+            f"{100 * o.max_lost_share:.0f} %) in measurement {name} after {tries} tries"
+        )
+
+    def _capture_once(
+        self, amplitude: float, bits: int, periods: int, velocity_offset: float | None
+    ) -> Capture:
+        """One excitation and its stream capture."""
         c, o = self.client, self.options
         offset = o.velocity_offset if velocity_offset is None else velocity_offset
         spec = self._excitation_spec(amplitude, bits)
@@ -454,14 +603,14 @@ class TuningSession:
             raise TuningError(f"timeout: the stream stopped for {STREAM_STALL_S:g} s before tick {end_tick}")
         if reason != "none":
             raise _ExcitationEnded(reason)
+        if self.capture.foreign:
+            self.state.messages.append(
+                f"frames left out on the stream id 0x{self.capture.cob_id:03X}: {self.capture.foreign} "
+                "(they did not continue the tick counter: another sender)"
+            )
+        self._check_log()
         capture = capture_from_frames(frames, stream_start, start_tick, spec)
         self._drive_ticks_used += end_tick - stream_start
-        if capture.lost > o.max_lost_share * capture.expected:
-            raise TuningError(
-                f"lost samples: {capture.lost} of {capture.expected} "
-                f"({100 * capture.lost / capture.expected:.1f} %, more than {100 * o.max_lost_share:.0f} %)"
-            )
-        self.state.captures[name] = capture
         return capture
 
     def _measure_open_loop(self, kp: float, motor):
@@ -599,19 +748,29 @@ class TuningSession:
             c.abort_session()
         self._session_open = False
         c.disarm_watchdog()
+        self._watchdog_armed = False
         c.stop_heartbeat()
 
     def _rollback(self) -> str:
         """Restore the backup, leave the drive disabled and not exciting; say what was done.
 
-        After the commit the verified result stands: a failure while writing the report only stops."""
+        Only a tuner that holds the session acts on the drive (one refused, or whose open failed,
+        leaves it to the session's owner). After the commit the verified result stands: a failure
+        while writing the report only stops."""
         c = self.client
         done = []
         if self._committed:
             with contextlib.suppress(Exception):
                 c.disable()
             c.stop_heartbeat()
-            return "the verified tuning was already committed and stays; drive disabled"
+            stored = " and stored (0x1010)" if self._saved else " (not stored: it is lost at power-off)"
+            return f"the new tuning IS in the drive: committed{stored}; {self._confirm_disabled(False)}"
+        if not self._session_open:
+            if self._watchdog_armed:
+                with contextlib.suppress(Exception):  # refused while another host's session is open
+                    c.disarm_watchdog()
+            c.stop_heartbeat()
+            return "nothing was changed"
         for action in (c.stop_excitation, lambda: c.configure_stream(False), c.disable):
             with contextlib.suppress(Exception):  # keep going: the next steps matter more
                 action()
@@ -636,11 +795,29 @@ class TuningSession:
                 done.append(
                     f"could not confirm the original parameters ({error}); the drive's watchdog restores them"
                 )
+        done.append(self._confirm_disabled(self._session_open))
         with contextlib.suppress(Exception):
             c.disarm_watchdog()
         c.stop_heartbeat()
-        done.append("drive disabled, excitation off")
         return "; ".join(done)
+
+    def _confirm_disabled(self, in_session: bool) -> str:
+        """What the drive says of its state, read back (not assumed); `in_session`: the session could not
+        be closed, so the drive's watchdog restores its snapshot once the heartbeat stops."""
+        c = self.client
+        try:
+            status = c.status()
+            exciting = c.excitation_running()
+        except (canopen.SdoCommunicationError, canopen.SdoAbortedError, can.CanError):
+            if not in_session:
+                return "the drive did not answer: its state is not confirmed"
+            return (
+                "the drive did not answer: its state is not confirmed; its watchdog restores the parameters "
+                f"and disables it within {self.options.watchdog_ms / 1000:g} s"
+            )
+        if status.state in ("disabled", "fault") and not exciting:
+            return "drive disabled, excitation off (read back)"
+        return f"the drive reports state {status.state}" + (", excitation running" if exciting else "")
 
     # ------------------------------------------------------------------ report
     def _report_skeleton(self, identity, motor, measurement, kp, amplitude, bits, plan: TuningPlan) -> dict:
@@ -665,6 +842,7 @@ class TuningSession:
     def _complete(self, report: dict) -> dict:
         report.setdefault("after_params", self.state.backup if report.get("outcome") == "dry_run" else None)
         report["messages"] = self.state.messages
+        report["host_node_id"] = self.client.host_node_id
         # drive_time_s: the drive time the measurements took (excited and streamed), what the session
         # costs on a machine in real time; a free-running emulator also runs between them
         report["timing"] = {
@@ -690,13 +868,19 @@ class TuningSession:
     def _write_json(self, name: str, content: dict) -> None:
         if self.report_dir is not None:
             self.report_dir.mkdir(parents=True, exist_ok=True)
-            (self.report_dir / name).write_text(json.dumps(content, indent=2) + "\n")
+            write_text_atomic(self.report_dir / name, json.dumps(content, indent=2) + "\n")
 
 
 class _ExcitationEnded(RuntimeError):
     def __init__(self, reason: str) -> None:
         super().__init__(f"the excitation ended early ({reason})")
         self.reason = reason
+
+
+def fault_text(status: DriveState, error_code: int) -> str:
+    """The faults as a tuner shows them: names (0x2130 sub 2), CiA 402 error code (0x603F), last error."""
+    names = ", ".join(status.faults) or "none latched"
+    return f"{names}; error code 0x{error_code:04X}; last error: {status.last_error}"
 
 
 def _same_value(a: object, b: object) -> bool:

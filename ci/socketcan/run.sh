@@ -4,14 +4,16 @@
 # The host kernel need not have CAN: a Debian 6.1 kernel (newest linux-image-6.1.0-*-amd64 apt knows)
 # boots under QEMU's TCG with a busybox initramfs (ci/socketcan/init), creates vcan0 and chroots into
 # this machine's root, shared read-only over 9p, where ci/socketcan/guest-test.sh runs candump, the
-# emulated drive (scaled pacing) and `servo-tune tune`. Results come back through a second, writable 9p
-# share: the run folder out/socketcan/<timestamp>/ (serial console, candump log, stderr of each process,
-# the tuning report). This script then checks them; the exit status is the verdict (0 pass, 1 fail).
+# emulated drive (scaled pacing) and `servo-tune tune`, with a CPU hog per guest core for the whole
+# tuning. Results come back through a second, writable 9p share: the run folder out/socketcan/<timestamp>/
+# (serial console, candump log, stderr of each process, the tuning report, the drive's counters). This
+# script then checks them, including that no stream sample was lost at the source; the exit status is the
+# verdict (0 pass, 1 fail).
 #
 # Environment (all optional):
 #   SOCKETCAN_PACING        emulator pacing factor in the guest (default 0.05)
-#   SOCKETCAN_TUNE_TIMEOUT  wall-clock limit of `servo-tune tune` in the guest, s (default 490)
-#   SOCKETCAN_VM_TIMEOUT    wall-clock limit of the whole VM, s (default 575)
+#   SOCKETCAN_TUNE_TIMEOUT  wall-clock limit of `servo-tune tune` in the guest, s (default 900)
+#   SOCKETCAN_VM_TIMEOUT    wall-clock limit of the whole VM, s (default 1000)
 #   SOCKETCAN_CACHE         kernel, numba and matplotlib cache (default $XDG_CACHE_HOME or ~/.cache,
 #                           then servo-commissioning/socketcan), keyed by kernel package and version
 #   SOCKETCAN_OUT           run folder (default <project>/out/socketcan/<timestamp>)
@@ -19,6 +21,7 @@
 #   SOCKETCAN_CPU           QEMU -cpu model (default max)
 #   SOCKETCAN_APPEND        extra guest kernel arguments
 #   SOCKETCAN_GUEST_SCRIPT  run this (an absolute path on the host) in the guest instead of guest-test.sh
+#   SOCKETCAN_CPU_HOGS      busy-loop processes in the guest during the tuning (default: one per guest core)
 # Needs root for apt-get (only when a tool or the kernel is missing) and no network but the package
 # registry: the VM has no network device at all.
 set -euo pipefail
@@ -26,12 +29,14 @@ set -euo pipefail
 HERE=$(cd "$(dirname "${BASH_SOURCE[0]}")" && pwd)
 ROOT=$(cd "$HERE/../.." && pwd)
 PACING=${SOCKETCAN_PACING:-0.05}
-TUNE_TIMEOUT=${SOCKETCAN_TUNE_TIMEOUT:-490}
-VM_TIMEOUT=${SOCKETCAN_VM_TIMEOUT:-575}
+TUNE_TIMEOUT=${SOCKETCAN_TUNE_TIMEOUT:-900}
+VM_TIMEOUT=${SOCKETCAN_VM_TIMEOUT:-1000}
 # outside the work tree: nothing here can end up in a commit (kernel ~9 MB, numba and matplotlib caches)
 CACHE=${SOCKETCAN_CACHE:-${XDG_CACHE_HOME:-$HOME/.cache}/servo-commissioning/socketcan}
 OUT=${SOCKETCAN_OUT:-$ROOT/out/socketcan/$(date +%Y%m%d-%H%M%S)}
 PY=$ROOT/.venv/bin/python
+# the project's own code first, also in a worktree whose venv was installed from another checkout
+export PYTHONPATH=$ROOT
 NUMBA_CACHE=$CACHE/numba-generic
 MPL_CACHE=$CACHE/matplotlib
 # insmod order (each after what it depends on). can-bcm: python-can's send_periodic (canopen's heartbeat
@@ -192,6 +197,7 @@ say "numba and matplotlib caches ready in $(awk -v a="$t_prewarm" -v b="$(date +
     printf 'SC_NUMBA_CACHE=%q\n' "$NUMBA_CACHE"
     printf 'SC_MPL_CACHE=%q\n' "$MPL_CACHE"
     printf 'SC_GUEST_SCRIPT=%q\n' "${SOCKETCAN_GUEST_SCRIPT:-$HERE/guest-test.sh}"
+    [ -z "${SOCKETCAN_CPU_HOGS:-}" ] || printf 'SC_CPU_HOGS=%q\n' "$SOCKETCAN_CPU_HOGS"
 } > "$OUT/guest.env"
 
 say "booting $(cat "$KDIR/release") under QEMU TCG (limit ${VM_TIMEOUT} s); run folder $OUT"
@@ -267,6 +273,123 @@ fi
 [ "$stream" -gt 0 ] || fail "no stream frames (id $STREAM_ID) in session.log"
 [ "$drops" = 0 ] || fail "candump reported dropped frames: $(grep -m 3 DROPCOUNT "$OUT/session.log" | tr '\n' ';')"
 
+# ----- no stream sample lost at the source, with every guest core busy --------------------------------
+# candump saw every frame the drive sent (no DROPCOUNT, checked above): a counter gap inside one stream
+# run (from an enable write of 0x2120 sub 1 to the next) is a sample the drive never sent. The drive's
+# own count of lost frames (0x2120 sub 5) must be 0, and every capture of the tuner complete.
+source_summary=$("$PY" - "$OUT" "$STREAM_ID" << 'EOF' 2>&1
+import json, re, sys
+from pathlib import Path
+
+import numpy as np
+
+out, stream_id = Path(sys.argv[1]), sys.argv[2].upper()
+COUNTER_MODULO = 1 << 14  # the stream frame's tick counter (bits 0-13)
+SDO_REQUEST = "601"  # node 1's SDO server receives here
+
+# stream runs and counter gaps, from candump's log
+runs = frames = gaps = gap_samples = largest = repeated = 0
+decimation, previous = 1, None
+try:
+    lines = (out / "session.log").read_text().splitlines()
+except OSError as error:
+    print(f"FAIL session.log unreadable: {error}")
+    lines = []
+for line in lines:
+    parts = line.split()
+    if len(parts) < 3 or "#" not in parts[2]:
+        continue
+    can_id, _, payload = parts[2].partition("#")
+    if payload.startswith("R"):
+        continue
+    data = bytes.fromhex(payload)
+    # expedited SDO download to 0x2120: sub 1 = 1 starts a stream run, sub 2 sets the decimation
+    if can_id == SDO_REQUEST and len(data) == 8 and data[0] & 0xE2 == 0x22 and data[1:3] == b"\x20\x21":
+        if data[3] == 2:
+            decimation = data[4]
+        elif data[3] == 1 and data[4] == 1:
+            runs += 1
+            previous = None
+    elif can_id == stream_id and len(data) == 8:
+        frames += 1
+        counter = int.from_bytes(data[:2], "little") % COUNTER_MODULO
+        if previous is not None:
+            advance = (counter - previous) % COUNTER_MODULO
+            if advance == 0:
+                repeated += 1
+            elif advance != decimation:
+                gaps += 1
+                gap_samples += advance // decimation - 1
+                largest = max(largest, advance)
+        previous = counter
+print(f"INFO stream runs {runs}, {frames} frames, {gaps} counter gaps ({gap_samples} samples missing, "
+      f"largest gap {largest} ticks), {repeated} repeated counters")
+if gaps or repeated:
+    print(f"FAIL stream samples lost at the source: {gap_samples} samples in {gaps} counter gaps (largest "
+          f"{largest} ticks), {repeated} repeated counters in candump's log")
+
+# the drive's counters (guest-test.sh read them after the tuning)
+counters = {}
+try:
+    for line in (out / "drive-counters.txt").read_text().splitlines():
+        name, value = line.split()
+        counters[name] = int(value)
+except (OSError, ValueError) as error:
+    print(f"FAIL drive counters unreadable: {error}")
+if "frames_lost" in counters:
+    waits = ""
+    if "send_waits" in counters:
+        waited_ms = counters.get("send_wait_ms", "?")
+        waits = f", {counters['send_waits']} waits for the transmit queue, {waited_ms} ms (sub 7, sub 8)"
+    print(f"INFO drive frames sent {counters.get('frames_sent', '?')}, lost {counters['frames_lost']} "
+          f"(0x2120 sub 4, sub 5){waits}")
+    if counters["frames_lost"]:
+        print(f"FAIL the drive lost {counters['frames_lost']} stream frames (0x2120 sub 5)")
+else:
+    print("FAIL the drive's lost-frame counter (0x2120 sub 5) was not read")
+
+# the tuner's captures: the report's measurement and every capture's ticks in samples.npz
+try:
+    report = json.loads((out / "report.json").read_text())
+except (OSError, ValueError):
+    report = {}
+lost = (report.get("measurement") or {}).get("lost_samples")
+if lost:
+    print(f"FAIL the tuner's measurement lost {lost} samples")
+for message in report.get("messages", []):
+    if re.search(r"lost \d+ of \d+ samples", message):
+        print(f"FAIL a capture was measured again: {message}")
+try:
+    samples = np.load(out / "report" / "samples.npz")
+except (OSError, ValueError) as error:
+    print(f"FAIL samples.npz unreadable: {error}")
+else:
+    captured = []
+    for key in sorted(k for k in samples.files if k.endswith("_tick")):
+        name, tick = key.removesuffix("_tick"), samples[key]
+        missing = int(np.sum(np.diff(tick) - 1)) if tick.size else 0
+        captured.append(f"{name} {tick.size} samples ({missing} missing)")
+        if missing:
+            print(f"FAIL capture {name} misses {missing} samples")
+    print(f"INFO captures {', '.join(captured) or 'none'}")
+EOF
+)
+while IFS= read -r line; do
+    case $line in
+        FAIL\ *) fail "${line#FAIL }" ;;
+    esac
+done <<< "$source_summary"
+# the kernel's input backlog drops during the session (/proc/net/softnet_stat, 2nd column, hex, per CPU)
+softnet_drops() {
+    local processed dropped rest sum=0
+    while read -r processed dropped rest; do sum=$((sum + 16#$dropped)); done < "$1"
+    echo "$sum"
+}
+backlog_drops="?"
+if [ -f "$OUT/softnet-before.txt" ] && [ -f "$OUT/softnet-after.txt" ]; then
+    backlog_drops=$(($(softnet_drops "$OUT/softnet-after.txt") - $(softnet_drops "$OUT/softnet-before.txt")))
+fi
+
 # ----- replay of the session log on the host: the same result and FRF as the live session ----------
 if [ -f "$OUT/session.log" ] && [ -s "$OUT/report.json" ]; then
     if "$ROOT/.venv/bin/servo-tune" replay "$OUT/session.log" --node-id 1 --json \
@@ -314,6 +437,9 @@ echo "  exit codes    qemu $qemu_rc, guest $(rc_of guest), tuner $(rc_of tuner),
     "candump $(rc_of candump)"
 echo "  candump       $frames frames, $stream stream frames (id $STREAM_ID), $drops drop reports"
 echo "  emulator      pacing $PACING, ${overruns:-overruns ?}"
+echo "  load          CPU hogs in the guest used $(cat "$OUT/hogs-cpu.s" 2> /dev/null || echo ?) CPU s;" \
+    "kernel backlog drops $backlog_drops"
+sed -n 's/^INFO /  source        /p' <<< "$source_summary"
 sed -n 's/^INFO /  report        /p' <<< "$report_summary"
 if [ ${#failures[@]} -gt 0 ]; then
     echo "socketcan: FAIL"
