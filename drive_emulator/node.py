@@ -181,13 +181,15 @@ class DriveNetwork(canopen.Network):
 
         Like a CAN controller whose transmit queue is full, the sender waits: for the bit time of the
         frames ahead (beyond ``TX_QUEUE_S`` of them), and, when the interface refuses a frame (SocketCAN
-        ENOBUFS under CPU load), until it takes it. Only a bus that takes no frame for
-        ``BUS_UNUSABLE_S`` makes it give frames up (counted in ``counters.lost``); from then on each
-        call tries its first frame once, and gives up the rest at once if that fails too, until a frame
-        goes out again. In real time the stream never waits (it needs 54 % of 1 Mbit/s); a
-        free-running drive slows down to what the bus carries instead of flooding it.
+        ENOBUFS under CPU load), until it takes it. Only waiting ``BUS_UNUSABLE_S`` since the call's first
+        refused frame (so that a bus taking a frame now and then cannot hold the firmware thread longer)
+        makes it give frames up (``counters.lost``); then each call tries its first frame once, and gives
+        up the rest at once if that fails too, until a frame goes out again. In real time the stream
+        never waits (it needs 54 % of 1 Mbit/s); a free-running drive slows down to what the bus carries
+        instead of flooding it.
         """
         sent = 0
+        first_refusal: float | None = None  # of this call: a call waits at most BUS_UNUSABLE_S in all
         with self.send_lock:
             for message in messages:
                 bits = frame_bits_worst_case(len(message.data))
@@ -196,7 +198,8 @@ class DriveNetwork(canopen.Network):
                 backlog = self._bus_free_at - now
                 if backlog > TX_QUEUE_S:
                     time.sleep(backlog - TX_QUEUE_S)
-                if not self._send_waiting(message, counters):
+                ok, first_refusal = self._send_waiting(message, counters, first_refusal)
+                if not ok:
                     counters.lost += len(messages) - sent
                     return sent
                 sent += 1
@@ -204,8 +207,14 @@ class DriveNetwork(canopen.Network):
                 counters.bits += bits
         return sent
 
-    def _send_waiting(self, message: can.Message, counters: SendCounters) -> bool:
-        """Hand `message` to the interface, waiting while its transmit queue is full; False if given up."""
+    def _send_waiting(
+        self, message: can.Message, counters: SendCounters, first_refusal: float | None
+    ) -> tuple[bool, float | None]:
+        """Hand `message` to the interface, waiting while its transmit queue is full; False if given up.
+
+        `first_refusal` is the time of the calling batch's first refused frame (None: none yet), returned
+        updated: a bus that takes a frame now and then must not hold the firmware thread (watchdog, SDO)
+        for longer than ``BUS_UNUSABLE_S`` in one batch."""
         assert self.bus is not None
         waiting_since: float | None = None
         while True:
@@ -214,15 +223,16 @@ class DriveNetwork(canopen.Network):
             except can.CanError:
                 now = time.monotonic()
                 if self._unusable:
-                    return False
+                    return False, first_refusal
                 if waiting_since is None:
                     waiting_since = now
                     counters.waits += 1
-                elif now - waiting_since >= BUS_UNUSABLE_S:
+                first_refusal = now if first_refusal is None else first_refusal
+                if now - first_refusal >= BUS_UNUSABLE_S:
                     counters.wait_s += now - waiting_since
                     self._unusable = True
                     logger.warning("the bus took no frame for %.1f s: frames are given up", BUS_UNUSABLE_S)
-                    return False
+                    return False, first_refusal
                 time.sleep(SEND_RETRY_S)
                 continue
             if waiting_since is not None:
@@ -230,7 +240,7 @@ class DriveNetwork(canopen.Network):
             if self._unusable:
                 logger.warning("the bus takes frames again")
                 self._unusable = False
-            return True
+            return True, first_refusal
 
 
 class TimerHeartbeatNmtSlave(NmtSlave):
@@ -464,7 +474,7 @@ class DriveNode:
             include_current=_flag("stream.include_current", raw)
         )
         r[(0x2120, 4)] = lambda: self.counters.frames & 0xFFFFFFFF
-        r[(0x2120, 5)] = lambda: self.counters.lost & 0xFFFFFFFF
+        r[(0x2120, 5)] = lambda: self.frames_lost & 0xFFFFFFFF
         r[(0x2120, 6)] = lambda: self._stream_start_tick & 0xFFFFFFFF
         r[(0x2120, 7)] = lambda: self.counters.waits & 0xFFFFFFFF
         r[(0x2120, 8)] = lambda: round(self.counters.wait_s * 1000.0) & 0xFFFFFFFF
@@ -802,6 +812,10 @@ class DriveNode:
         session, which the watchdog no longer guards, is aborted (its snapshot restored)."""
         if self._session_snapshot is not None:
             self._restore_session()
+            # the host that was tuning no longer holds the drive: nothing it wrote or runs may go on
+            self.firmware.disable()
+            self.cia.state = cia402.SWITCH_ON_DISABLED
+            self._stream_enabled = False
         self._unsubscribe_consumer()
         self._consumer_id, self._consumer_time_s, self._host_last_seen = 0, 0.0, None
 
@@ -867,7 +881,8 @@ class DriveNode:
 
     @property
     def frames_lost(self) -> int:
-        return self.counters.lost
+        """This node's frames given up, and those of the bus's canopen services (SDO, EMCY, boot-up)."""
+        return self.counters.lost + self.network.counters.lost
 
     @property
     def bits_sent(self) -> int:

@@ -1318,6 +1318,39 @@ def test_an_unusable_bus_does_not_hang_the_drive(bench: Bench) -> None:
     assert counters.wait_s >= 0.9  # it waited about BUS_UNUSABLE_S before giving frames up
 
 
+class TricklingBus(can.BusABC):
+    """Takes one frame every `period_s` and refuses the others (ENOBUFS)."""
+
+    def __init__(self, period_s: float) -> None:
+        super().__init__(channel="trickle")
+        self.period_s, self.last_taken = period_s, time.monotonic()
+
+    def send(self, msg: can.Message, timeout: float | None = None) -> None:
+        if time.monotonic() - self.last_taken < self.period_s:
+            raise can.CanOperationError("Failed to transmit: No buffer space available [Error Code 105]")
+        self.last_taken = time.monotonic()
+
+    def _recv_internal(self, timeout):
+        return None, False
+
+
+def test_a_bus_that_takes_a_frame_now_and_then_cannot_hold_the_drive() -> None:
+    """A bus taking one frame every 0.4 s: one batch waits about BUS_UNUSABLE_S in all, not 0.4 s per
+    frame (10 frames would hold the firmware thread, its watchdog and SDO for 4 s)."""
+    from drive_emulator.node import BUS_UNUSABLE_S, DriveNetwork, SendCounters
+
+    bus = TricklingBus(0.4)
+    network = DriveNetwork(bus)
+    counters = SendCounters()
+    messages = [can.Message(arbitration_id=0x281, data=bytes(8), is_extended_id=False)] * 10
+    start = time.monotonic()
+    sent = network.transmit(messages, counters)
+    took = time.monotonic() - start
+    bus.shutdown()
+    assert took < BUS_UNUSABLE_S + 0.3, took
+    assert sent <= 3 and counters.lost == len(messages) - sent
+
+
 def stream_on(rig: Rig) -> int:
     """NMT start and the stream enabled; the start tick."""
     rig.node.nmt.state = "OPERATIONAL"
@@ -1425,8 +1458,12 @@ def test_nmt_reset_communication_aborts_the_session_and_disarms_the_watchdog(
     before = {name: fw.get(name) for name in SESSION_PARAMS}
     write(node, 0x2100, 1, 1)
     session_changes(node)
+    enable(node)
+    write(node, 0x2120, 1, 1)
     node.nmt.send_command(0x82)
     assert wait_for(lambda: rig.drive.node.nmt_state == "PRE-OPERATIONAL", timeout=1.0)
     assert wait_for(lambda: {name: fw.get(name) for name in SESSION_PARAMS} == before, timeout=1.0)
     assert read(node, 0x1016, 1) == 0
     assert read(node, 0x2100, 2) == 0 and read(node, 0x2100, 3) == 0
+    # the tuner lost the drive: nothing it wrote or started may go on
+    assert fw.status().state == "disabled" and read(node, 0x2120, 1) == 0

@@ -306,3 +306,50 @@ def test_a_repeated_sdo_request_is_dropped_as_a_retry(base, tmp_path):
     replayed = json.loads(out)
     assert replayed["result"] == live["result"]
     assert "replay: 1 repeated SDO frames dropped (copies or retries)" in replayed["messages"]
+
+
+def test_a_measurement_with_all_its_stream_frames_missing_is_refused(base, tmp_path):
+    """Every stream frame of the open loop missing (a candump filter, a drop): the window stays a
+    measurement and is refused, instead of vanishing and letting an earlier one stand in for it."""
+    _, lines = base
+    first, last = longest_windows(lines)[0]
+    gone = {first + i for i in rows(lines[first:last], STREAM)}
+    code, _, err = replay_lines([x for k, x in enumerate(lines) if k not in gone], tmp_path / "empty.log")
+    assert code == 2
+    assert "holds no stream frame" in err
+
+
+def _ending(lines: list[str], requests: list[str]) -> list[str]:
+    """SDO writes to node 1 (request data, the drive's answer made from it) after the last line."""
+    stamp = float(lines[-1].split(")")[0].lstrip("("))
+    channel = lines[-1].split()[1]
+    out = []
+    for k, request in enumerate(requests):
+        answer = "60" + request[2:8] + "00000000"
+        out.append(f"({stamp + 0.001 * (2 * k + 1):.6f}) {channel} 601#{request}\n")
+        out.append(f"({stamp + 0.001 * (2 * k + 2):.6f}) {channel} 581#{answer}\n")
+    return out
+
+
+STOP_EXCITATION, STREAM_OFF = "2F10210100000000", "2F20210100000000"
+ZERO_VELOCITY, DISABLE, ABORT = "23FF600000000000", "2B40600000000000", "2F00210103000000"
+
+
+@pytest.mark.parametrize(
+    ("ending", "code", "outcome"),
+    [
+        ([STOP_EXCITATION, STREAM_OFF, ZERO_VELOCITY, DISABLE, ABORT], 0, "dry_run"),  # the session's own end
+        ([STOP_EXCITATION, STREAM_OFF, DISABLE, ABORT], 3, "rolled_back"),  # a rollback (Ctrl-C, a fault)
+    ],
+)
+def test_a_session_aborted_after_its_measurement_is_a_dry_run_only_if_it_ended_as_one(
+    base, tmp_path, ending, code, outcome
+):
+    """A live tuning interrupted after its open-loop measurement (before any write) ended "tuning
+    failed", status 3: the replay must not call it a dry run with status 0."""
+    _, lines = base
+    _, last = longest_windows(lines)[0]  # the open loop's stream-off answer
+    log = [*lines[: last + 1], *_ending(lines[: last + 1], ending)]
+    status, out, err = replay_lines(log, tmp_path / f"{outcome}.log")
+    assert status == code, err
+    assert json.loads(out)["outcome"] == outcome

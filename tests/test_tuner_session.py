@@ -306,6 +306,33 @@ def test_counter_progression_leaves_out_stray_and_repeated_frames_not_gaps():
     assert progression.advance == (42 - 16380) % 16384
 
 
+def test_a_stray_sender_does_not_keep_a_stalled_stream_alive():
+    """The drive's stream stops while another sender goes on repeating a frame on its id: the capture
+    reports the stall (after stall_s), it does not wait for ever on frames it leaves out."""
+    capture = StreamCapture(1)
+    capture.start()
+    capture.anchor(0)
+    frame = can.Message(arbitration_id=0x281, data=bytes(8), is_extended_id=False)  # counter 0
+    capture.on_message_received(frame)
+    stop = threading.Event()
+
+    def stray_sender() -> None:  # for 3 s at most, so that a capture fooled by it fails, not hangs
+        deadline = time.monotonic() + 3.0
+        while not stop.wait(0.01) and time.monotonic() < deadline:
+            capture.on_message_received(frame)
+
+    sender = threading.Thread(target=stray_sender, daemon=True)
+    sender.start()
+    try:
+        start = time.monotonic()
+        assert capture.wait_for_tick(100, stall_s=0.3) is False
+        assert time.monotonic() - start < 2.0
+    finally:
+        stop.set()
+        sender.join(1.0)
+    assert capture.stop().shape[0] == 1
+
+
 def test_a_stray_frame_on_the_stream_id_is_left_out(tmp_path):
     """Another sender puts one frame with a far-off counter on 0x281 during a measurement: the capture
     leaves it out (and says so) instead of failing with nearly every sample "lost"."""

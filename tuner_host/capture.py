@@ -97,7 +97,6 @@ class StreamCapture(can.Listener):
         self._arrived = threading.Condition(self._lock)
         self._frames: list[bytes] = []
         self._held: bytes | None = None
-        self._received = 0  # frames arrived, kept or not (a stalled stream receives none)
         self._recording = False
         self._first_counter: int | None = None
         self._progression = CounterProgression()
@@ -112,7 +111,6 @@ class StreamCapture(can.Listener):
         with self._lock:
             if not self._recording:
                 return
-            self._received += 1
             if self._first_counter is None:
                 self._first_counter = counter
             held_accepted, accepted = self._progression.offer(counter)
@@ -129,7 +127,6 @@ class StreamCapture(can.Listener):
         with self._lock:
             self._frames = []
             self._held = None
-            self._received = 0
             self._recording = True
             self._first_counter = None
             self._progression = CounterProgression()
@@ -164,14 +161,19 @@ class StreamCapture(can.Listener):
             return np.zeros((0, 8), dtype=np.uint8)
         return np.frombuffer(b"".join(frames), dtype=np.uint8).reshape(-1, 8)
 
+    def _progress(self) -> int:
+        """Frames of the stream kept or held so far: frames left out (another sender on the stream id)
+        do not keep a stalled stream alive."""
+        return len(self._frames) + (self._held is not None)
+
     def wait_for_tick(self, tick: int, stall_s: float) -> bool:
         """Block until a frame of tick >= `tick` arrived; False when the stream stalled: no frame for
         `stall_s` (a drive in real time, scaled or free-running keeps streaming; only a dead link stops)."""
         with self._lock:
-            last_count, last_change = self._received, time.monotonic()
+            last_count, last_change = self._progress(), time.monotonic()
             while self._latest() < tick:
-                if self._received != last_count:
-                    last_count, last_change = self._received, time.monotonic()
+                if self._progress() != last_count:
+                    last_count, last_change = self._progress(), time.monotonic()
                 remaining = last_change + stall_s - time.monotonic()
                 if remaining <= 0:
                     return False

@@ -378,10 +378,17 @@ class SessionLog:
     saved: bool = False
     host_id: int | None = None
     design_writes: int = 0  # gain and filter writes after the last PRBS measurement
+    last_writes: list[str] = field(default_factory=list)  # the objects of the last two writes
     sdo_problems: list[tuple[int, str]] = field(default_factory=list)
     sdo_problem_count: int = 0
     sdo_duplicates: int = 0
     missing: list[str] = field(default_factory=list)  # what a session cut by the log's end lacks
+
+    @property
+    def ended_as_dry_run(self) -> bool:
+        """The live session's own ending (target velocity 0, then disabled) came before the abort; a
+        rollback disables without it, so a failure is never mistaken for a dry run."""
+        return self.last_writes == ["0x60FF", "0x6040"]
 
 
 class _NodeTracker:
@@ -507,6 +514,8 @@ class _NodeTracker:
                 current.outcome_command = int(raw)
                 self._end()
             return
+        if current is not None:
+            current.last_writes = [*current.last_writes[-1:], name]
         if name == "0x1016.1":
             producer = int(raw) >> 16
             if producer:
@@ -532,9 +541,14 @@ class _NodeTracker:
 
     def _close_window(self, t: Transfer) -> None:
         w, self.window = self.window, None
-        if w is None or not w["confirmed"] or w["stream_start"] is None or not w["kept"]:
+        if w is None or not w["confirmed"] or w["stream_start"] is None:
             return
-        frames = np.concatenate(w["frames"]) if len(w["frames"]) > 1 else w["frames"][0]
+        # a window whose frames are all missing stays a measurement (refused later): left out, an earlier
+        # measurement with the same settings would stand in for it
+        if not w["frames"]:
+            frames = np.zeros((0, 8), dtype=np.uint8)
+        else:
+            frames = np.concatenate(w["frames"]) if len(w["frames"]) > 1 else w["frames"][0]
         if w["start_tick"] is not None:  # a PRBS measurement: later gain and filter writes are the design's
             self.current.design_writes = 0
         self.current.measurements.append(
@@ -1039,7 +1053,7 @@ def _replay(session: SessionLog, prbs: list[Measurement], peaking_db, max_lost_s
                 + (f" ({verdict.message})" if verifications and verifications[-1].capture is not None else "")
             )
         outcome = "tuned"
-    elif verifications or session.design_writes:
+    elif verifications or session.design_writes or not session.ended_as_dry_run:
         outcome = "rolled_back"
     else:
         outcome = "dry_run"

@@ -760,8 +760,9 @@ class TuningSession:
         c = self.client
         done = []
         if self._committed:
-            with contextlib.suppress(Exception):
-                c.disable()
+            if not self._another_session_open():  # a drive another host has opened since is not ours
+                with contextlib.suppress(Exception):
+                    c.disable()
             c.stop_heartbeat()
             stored = " and stored (0x1010)" if self._saved else " (not stored: it is lost at power-off)"
             return f"the new tuning IS in the drive: committed{stored}; {self._confirm_disabled(False)}"
@@ -779,7 +780,9 @@ class TuningSession:
                 c.abort_session()
                 done.append("the drive restored its session snapshot")
                 self._session_open = False
-        if self.state.backup:
+        if self.state.backup and not self._session_open and self._another_session_open():
+            done.append("another host opened a session since the abort: its parameters are left alone")
+        elif self.state.backup:
             try:
                 now = c.read_all()
                 differing = {
@@ -792,14 +795,20 @@ class TuningSession:
                     done.append(f"{len(differing)} parameters written back")
                 done.append("the original parameters are in place")
             except Exception as error:  # noqa: BLE001
-                done.append(
-                    f"could not confirm the original parameters ({error}); the drive's watchdog restores them"
-                )
+                watchdog = "; the drive's watchdog restores them" if self._session_open else ""
+                done.append(f"could not confirm the original parameters ({error}){watchdog}")
         done.append(self._confirm_disabled(self._session_open))
         with contextlib.suppress(Exception):
             c.disarm_watchdog()
         c.stop_heartbeat()
         return "; ".join(done)
+
+    def _another_session_open(self) -> bool:
+        """After this tuner closed its session: has another host opened one (the drive is then theirs)?"""
+        try:
+            return self.client.session_open()
+        except (canopen.SdoCommunicationError, canopen.SdoAbortedError, can.CanError):
+            return False
 
     def _confirm_disabled(self, in_session: bool) -> str:
         """What the drive says of its state, read back (not assumed); `in_session`: the session could not
