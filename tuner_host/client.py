@@ -229,13 +229,13 @@ class DriveClient:
             "serial": int(sdo[0x1018][4].raw),
         }
 
-    def check_identity(self) -> dict[str, object]:
-        ident = self.identity()
-        if ident["device_type"] != CIA402_SERVO_DEVICE_TYPE:
+    def check_device_type(self) -> None:
+        """Raise DriveError unless the node is a CiA 402 servo drive (0x1000, one expedited read)."""
+        device_type = int(self.node.sdo[0x1000].raw)
+        if device_type != CIA402_SERVO_DEVICE_TYPE:
             raise DriveError(
-                f"node {self.node_id} is not a CiA 402 servo drive (device type 0x{ident['device_type']:08X})"
+                f"node {self.node_id} is not a CiA 402 servo drive (device type 0x{device_type:08X})"
             )
-        return ident
 
     # ------------------------------------------------------------------ host heartbeat and watchdog
     def start_heartbeat(self, period_s: float = 0.05) -> None:
@@ -285,11 +285,17 @@ class DriveClient:
         self._write_refusable(0x1016, 1, 0, "disarming the watchdog (0x1016)")
 
     def _write_refusable(self, index: int, subindex: int, value: int, what: str) -> None:
-        """Write an object; a refusal raises DriveError with the drive's reason (0x2130 sub 4)."""
+        """Write an object; a refusal raises DriveError with the drive's reason (0x2130 sub 4).
+
+        The watchdog and session objects are refused while another host's session is open: the reason
+        then comes from the owner (0x2100 sub 3, one frame), not the last-error text, whose segmented
+        upload on the shared SDO channel would break a transfer of the session's owner."""
         try:
             self.node.sdo[index][subindex].raw = value
         except canopen.SdoAbortedError as error:
-            raise DriveError(f"the drive refused {what}: {self.last_error()} ({error})") from None
+            owner = self.session_owner() if index in (0x1016, 0x2100) and error.code == 0x0800_0022 else None
+            reason = f"a commissioning session of host 0x{owner:02X} is open" if owner else self.last_error()
+            raise DriveError(f"the drive refused {what}: {reason} ({error})") from None
 
     # ------------------------------------------------------------------ parameters
     def _variable(self, name: str) -> canopen.sdo.base.Variable:
@@ -384,14 +390,16 @@ class DriveClient:
             raise DriveError(f"node {self.node_id} is in a commissioning session of {host}")
 
     # ------------------------------------------------------------------ state and commands
-    def status(self) -> DriveState:
+    def status(self, with_text: bool = True) -> DriveState:
+        """State, faults, tick and (`with_text`) the last-error text, a segmented upload: a tuner that
+        does not hold the session yet reads without it."""
         sdo = self.node.sdo
         bits = int(sdo["drive_status"]["faults"].raw)
         return DriveState(
             state=DRIVE_STATES[int(sdo["drive_status"]["state"].raw)],
             faults=tuple(name for bit, name in FAULT_BITS.items() if bits & bit),
             tick=int(sdo["drive_status"]["tick"].raw),
-            last_error=str(sdo["drive_status"]["last_error"].raw),
+            last_error=str(sdo["drive_status"]["last_error"].raw) if with_text else "",
         )
 
     def last_error(self) -> str:

@@ -337,7 +337,9 @@ class TuningSession:
         # 1. connect
         self.progress("connect", 0.0)
         c.wait_for_node()
-        identity = c.check_identity()
+        # until the session is this tuner's, one-frame (expedited) SDO only: the drive has one SDO
+        # channel, and a segmented transfer of a second client breaks one of the session's owner
+        c.check_device_type()
         c.check_no_session()  # nothing is written before these checks
         self._clear_or_refuse_faults()
         given = c.host_node_id is not None
@@ -357,6 +359,7 @@ class TuningSession:
                 f"node {c.node_id}'s session opened for host 0x{owner:02X}, not this tuner's "
                 f"0x{host_id:02X}: another tuner re-pointed the watchdog meanwhile"
             )
+        identity = c.identity()
         self.state.backup = c.read_all()
         self._tick_start = c.status().tick
         motor = self._motor = c.motor_data()
@@ -462,10 +465,10 @@ class TuningSession:
     def _clear_or_refuse_faults(self) -> None:
         """A drive with latched faults is refused unless `clear_faults`: then the CiA 402 fault reset."""
         c = self.client
-        status = c.status()
+        status = c.status(with_text=False)
         if status.state != "fault" and not status.faults:
             return
-        found = fault_text(status, c.error_code())
+        found = fault_text(c.status(), c.error_code())
         if not self.options.clear_faults:
             raise TuningError(
                 f"node {c.node_id} has latched faults ({found}); clear them with `servo-tune reset` "
