@@ -293,14 +293,9 @@ def test_counter_progression_leaves_out_stray_and_repeated_frames_not_gaps():
     counters = [16380, 16381, 9000, 16382, 16383, 16383, 0, 16000, 1, 2, 40, 41, 42]
     expected = [16380, 16381, 16382, 16383, 0, 1, 2, 40, 41, 42]
     progression = CounterProgression()
-    kept, held = [], None
+    kept = []
     for counter in counters:
-        held_accepted, accepted = progression.offer(counter)
-        if held_accepted:
-            kept.append(held)
-        if accepted:
-            kept.append(counter)
-        held = counter if progression.holding else None
+        kept.extend(progression.keep(counter, counter))
     assert kept == expected
     assert progression.foreign == 3  # 9000, the repeated 16383, 16000
     assert progression.advance == (42 - 16380) % 16384

@@ -11,6 +11,7 @@ from __future__ import annotations
 
 import threading
 import time
+from typing import TypeVar
 
 import can
 import numpy as np
@@ -22,6 +23,8 @@ from drive_emulator.stream import (
     DecodedStream,
     decode_frames,
 )
+
+T = TypeVar("T")
 
 
 class CounterProgression:
@@ -48,6 +51,7 @@ class CounterProgression:
         self.foreign = 0
         self._last: int | None = None
         self._held: int | None = None
+        self._held_item: object = None
 
     @property
     def holding(self) -> bool:
@@ -81,6 +85,18 @@ class CounterProgression:
         self._held = counter
         return held_accepted, False
 
+    def keep(self, counter: int, item: T) -> list[T]:
+        """``offer`` with the frames themselves: the items (`item` is this frame's) kept now, in order;
+        a held frame's item is kept here until the next frame tells."""
+        held_item, self._held_item = self._held_item, None
+        held_accepted, accepted = self.offer(counter)
+        kept = [held_item] if held_accepted else []
+        if accepted:
+            kept.append(item)
+        elif self.holding:
+            self._held_item = item
+        return kept
+
 
 class StreamCapture(can.Listener):
     """Collects node `node_id`'s velocity-stream frames (TPDO2) between ``start()`` and ``stop()``.
@@ -96,7 +112,6 @@ class StreamCapture(can.Listener):
         self._lock = threading.Lock()
         self._arrived = threading.Condition(self._lock)
         self._frames: list[bytes] = []
-        self._held: bytes | None = None
         self._recording = False
         self._first_counter: int | None = None
         self._progression = CounterProgression()
@@ -113,20 +128,12 @@ class StreamCapture(can.Listener):
                 return
             if self._first_counter is None:
                 self._first_counter = counter
-            held_accepted, accepted = self._progression.offer(counter)
-            if held_accepted:
-                self._frames.append(self._held)
-            self._held = None
-            if accepted:
-                self._frames.append(bytes(msg.data))
-            elif self._progression.holding:
-                self._held = bytes(msg.data)
+            self._frames.extend(self._progression.keep(counter, bytes(msg.data)))
             self._arrived.notify_all()
 
     def start(self) -> None:
         with self._lock:
             self._frames = []
-            self._held = None
             self._recording = True
             self._first_counter = None
             self._progression = CounterProgression()
@@ -156,7 +163,6 @@ class StreamCapture(can.Listener):
             self._recording = False
             frames, self._frames = self._frames, []
             self.foreign = self._progression.foreign + int(self._progression.holding)
-            self._held = None
         if not frames:
             return np.zeros((0, 8), dtype=np.uint8)
         return np.frombuffer(b"".join(frames), dtype=np.uint8).reshape(-1, 8)
@@ -164,7 +170,7 @@ class StreamCapture(can.Listener):
     def _progress(self) -> int:
         """Frames of the stream kept or held so far: frames left out (another sender on the stream id)
         do not keep a stalled stream alive."""
-        return len(self._frames) + (self._held is not None)
+        return len(self._frames) + self._progression.holding
 
     def wait_for_tick(self, tick: int, stall_s: float) -> bool:
         """Block until a frame of tick >= `tick` arrived; False when the stream stalled: no frame for

@@ -718,14 +718,8 @@ def _live_kept(counter: list[int]) -> list[int]:
     """Indices of the frames the live capture keeps from this arrival order (``CounterProgression``)."""
     progression = CounterProgression()
     kept: list[int] = []
-    held: int | None = None
     for i, c in enumerate(counter):
-        held_accepted, accepted = progression.offer(c)
-        if held_accepted:
-            kept.append(held)
-        held = i if progression.holding else None
-        if accepted:
-            kept.append(i)
+        kept.extend(progression.keep(c, i))
     return kept
 
 

@@ -220,6 +220,15 @@ vm_s=$(awk -v a="$t_start" -v b="$t_end" 'BEGIN { printf "%.1f", b - a }')
 # ----------------------------------------------------------------------------------------- the verdict
 failures=()
 fail() { failures+=("$*"); }
+# every "FAIL reason" line of a summary printed by a python check is a failure
+fail_on_lines() {
+    local line
+    while IFS= read -r line; do
+        case $line in
+            FAIL\ *) fail "${line#FAIL }" ;;
+        esac
+    done <<< "$1"
+}
 rc_of() { if [ -f "$OUT/$1.rc" ]; then tr -d ' \n' < "$OUT/$1.rc"; else echo "missing"; fi; }
 
 [ "$qemu_rc" = 0 ] || fail "qemu exit code $qemu_rc$([ "$qemu_rc" = 124 ] && echo " (VM timeout ${VM_TIMEOUT} s)")"
@@ -258,11 +267,7 @@ for message in report.get("messages", []):
     print(f"INFO message: {message}")
 EOF
 )
-while IFS= read -r line; do
-    case $line in
-        FAIL\ *) fail "${line#FAIL }" ;;
-    esac
-done <<< "$report_summary"
+fail_on_lines "$report_summary"
 
 frames=0 stream=0 drops=0
 if [ -f "$OUT/session.log" ]; then
@@ -374,11 +379,7 @@ else:
     print(f"INFO captures {', '.join(captured) or 'none'}")
 EOF
 )
-while IFS= read -r line; do
-    case $line in
-        FAIL\ *) fail "${line#FAIL }" ;;
-    esac
-done <<< "$source_summary"
+fail_on_lines "$source_summary"
 # the kernel's input backlog drops during the session (/proc/net/softnet_stat, 2nd column, hex, per CPU)
 softnet_drops() {
     local processed dropped rest sum=0
