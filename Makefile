@@ -6,6 +6,7 @@ STAMP := $(VENV)/.installed
 
 .PHONY: demo test test-socketcan bench lint clean hub vcan
 
+# The dev extra brings the emulator extra (numba), which the tests and the demo run, and the hub.
 $(STAMP): pyproject.toml
 	$(PYTHON) -m venv $(VENV)
 	$(PY) -m pip install --quiet --upgrade pip
@@ -13,14 +14,16 @@ $(STAMP): pyproject.toml
 	touch $(STAMP)
 
 demo: $(STAMP)
-	$(VENV)/bin/servo-tune demo --plant plants/montech-belt.toml --report out/demo
+	$(VENV)/bin/servo-tune demo --plant montech-belt --report out/demo
 
+# two workers, a module per worker at a time (tests/conftest.py groups them); the CPU-hog tests alone after
 test: $(STAMP)
-	$(PY) -m pytest -q
+	$(PY) -m pytest -q -n 2 --dist loadgroup -m 'not cpu_hogs'
+	$(PY) -m pytest -q -m cpu_hogs
 
 # emulator, tuner and candump on a real vcan0 inside a QEMU VM (needs root; about 7 minutes)
 test-socketcan: $(STAMP)
-	ci/socketcan/run.sh
+	.ci/socketcan/run.sh
 
 bench: $(STAMP)
 	$(PY) -m benchmarks.run

@@ -26,16 +26,16 @@ from pathlib import Path
 
 import numpy as np
 
-from drive_emulator.firmware import Firmware
-from drive_emulator.plant import load_plant
-from drive_emulator.stream import (
+from drive_emulator.contract.plant import load_plant
+from drive_emulator.contract.stream import (
     COUNTER_MODULO,
     STREAM_SCALE_VELOCITY,
     decode_frames,
     frames_from_messages,
     pack_velocity_frames,
 )
-from drive_emulator.timing import TS_V
+from drive_emulator.contract.timing import TS_V
+from drive_emulator.firmware import Firmware
 
 # Not ``from benchmarks.run import ROOT``: run.py imports this module, and the cycle would break
 # ``python -m benchmarks.run``.

@@ -9,7 +9,7 @@ afterwards. Replay streams the log, so the time grows linearly with the size and
 stays that of one chunk and one session.
 
 ``python -m benchmarks.replay_scaling`` runs it alone (``--sizes-gb``, ``--runs``); ``make bench``
-runs it too (``benchmarks.run``). Results go to ``bench/replay_scaling.json``.
+runs it too (``benchmarks.run``). Results go to ``benchmarks/results/replay_scaling.json``.
 """
 
 from __future__ import annotations
@@ -70,7 +70,7 @@ def base_session(folder: Path) -> Path:
 def _passive_stream(channel: str, seconds: float) -> tuple[np.ndarray, list[str]]:
     """Node 1's stream frames (0x281) for `seconds`: their relative times and their text after the
     timestamp (counter continuing, a slow sine as e and v)."""
-    from drive_emulator.stream import pack_velocity_frames
+    from drive_emulator.contract.stream import pack_velocity_frames
 
     n = round(seconds * STREAM_HZ)
     tick = np.arange(n, dtype=np.int64)
@@ -196,7 +196,7 @@ def main() -> int:
     parser = argparse.ArgumentParser(description=__doc__.splitlines()[0])
     parser.add_argument("--sizes-gb", default=",".join(f"{s:g}" for s in SIZES_GB), help="log sizes, GB")
     parser.add_argument("--runs", type=int, default=3, help="replays per size below 1 GB (median)")
-    parser.add_argument("--out", default=str(ROOT / "bench" / "replay_scaling.json"))
+    parser.add_argument("--out", default=str(ROOT / "benchmarks" / "results" / "replay_scaling.json"))
     parser.add_argument("--child", help=argparse.SUPPRESS)
     args = parser.parse_args()
     if args.child:

@@ -1,4 +1,4 @@
-"""``make bench``: the tuning suite and the speed figures. Prints tables, writes bench/results.json.
+"""``make bench``: the tuning suite and the speed figures; prints tables, writes benchmarks/results/.
 
 - the tuning suite: every strategy (paper, optimal, inertia) on every plant of ``plants/`` through the
   full session over the virtual bus, several sessions each (medians);
@@ -6,7 +6,8 @@
   filter slots active and PRBS excitation on; the median of several runs, and the ratio to a bare loop;
 - real-time pacing held for a while (default 60 s): tick-chunk overruns and start-lateness percentiles;
 - the 4 kHz CAN stream in real time, stream decoding (numpy and cantools), the host's FRF and fit time
-  for a 60 s capture, and the peak memory of a 10-minute real-time run (``benchmarks.perf``).
+  for a 60 s capture, and the peak memory of a 10-minute real-time run (``benchmarks.perf``);
+- the candump -L parse rate of the replay and the generation time of a 16-bit PRBS;
 - replay time and peak memory of 0.1, 0.3 and 1 GB session logs (``benchmarks.replay_scaling``).
 """
 
@@ -24,11 +25,11 @@ from pathlib import Path
 
 import numpy as np
 
-from drive_emulator.filters import FilterSpec
+from drive_emulator.contract.filters import FilterSpec
+from drive_emulator.contract.plant import load_plant
+from drive_emulator.contract.timing import TS_V
 from drive_emulator.firmware import Firmware
 from drive_emulator.pacing import Pacer
-from drive_emulator.plant import load_plant
-from drive_emulator.timing import TS_V
 
 ROOT = Path(__file__).resolve().parent.parent
 FILTERS = (
@@ -98,8 +99,8 @@ def can_stream(duration_s: float) -> dict:
     import can
     import canopen
 
+    from drive_emulator.contract.stream import decode_frames, frame_bits_worst_case, frames_from_messages
     from drive_emulator.emulator import DriveEmulator
-    from drive_emulator.stream import decode_frames, frame_bits_worst_case, frames_from_messages
 
     channel = f"bench-{uuid.uuid4().hex}"
     drive_bus = can.Bus(interface="virtual", channel=channel, receive_own_messages=False)
@@ -318,7 +319,7 @@ def stream_decoding(frames_n: int = 1_000_000, cantools_n: int = 50_000, repeats
     """Vectorised stream decoding (numpy over the raw frames) against cantools' per-frame decode."""
     import cantools
 
-    from drive_emulator.stream import STREAM_SCALE_VELOCITY, decode_frames, pack_velocity_frames
+    from drive_emulator.contract.stream import STREAM_SCALE_VELOCITY, decode_frames, pack_velocity_frames
 
     rng = np.random.default_rng(0)
     tick = np.arange(frames_n, dtype=np.int64)
@@ -346,6 +347,41 @@ def stream_decoding(frames_n: int = 1_000_000, cantools_n: int = 50_000, repeats
     }
 
 
+def log_parsing_and_prbs(lines_n: int = 200_000, repeats: int = 5) -> dict:
+    """The candump -L parse rate of the replay (``tuner_host.logfile``, random frames of 0 to 8 bytes,
+    30 % with 29-bit ids) and the time to generate the longest PRBS (16 bits, divider 2), cache cleared;
+    medians of `repeats` (the first parse pays for fresh memory from the OS)."""
+    from drive_emulator.contract import excitation
+    from tuner_host.logfile import parse_candump_lines
+
+    rng = np.random.default_rng(2)
+    lines = []
+    for k in range(lines_n):
+        can_id = int(rng.integers(1 << 29)) if rng.random() < 0.3 else int(rng.integers(0x800))
+        ident = f"{can_id:08X}" if can_id > 0x7FF else f"{can_id:03X}"
+        data = rng.integers(0, 256, int(rng.integers(9)), dtype=np.uint8).tobytes().hex().upper()
+        lines.append(f"({1700000000 + k * 1e-3:.6f}) vcan0 {ident}#{data}\n")
+    parse_s = []
+    for _ in range(repeats):
+        start = time.perf_counter()
+        log = parse_candump_lines(lines)
+        parse_s.append(time.perf_counter() - start)
+    if len(log) != lines_n or log.problems:
+        raise RuntimeError(f"{lines_n} lines parsed to {len(log)} frames, {len(log.problems)} problems")
+    spec = excitation.ExcitationSpec(kind="prbs", amplitude=1.0, prbs_bits=16, prbs_divider=2)
+    prbs_s = []
+    for _ in range(repeats):
+        excitation._prbs_bits_cached.cache_clear()
+        start = time.perf_counter()
+        excitation.excitation_sequence(spec)
+        prbs_s.append(time.perf_counter() - start)
+    return {
+        "candump_lines": lines_n,
+        "candump_lines_per_s_median": lines_n / statistics.median(parse_s),
+        "prbs16_generation_s_median": statistics.median(prbs_s),
+    }
+
+
 def main() -> int:
     from tuner_host.procedure import STRATEGIES
 
@@ -360,7 +396,7 @@ def main() -> int:
     parser.add_argument("--sessions", type=int, default=3, help="tuning sessions per plant and strategy")
     parser.add_argument("--long-s", type=float, default=600.0, help="real-time run for the peak memory, s")
     parser.add_argument("--strategies", default=",".join(STRATEGIES), help="comma-separated strategies")
-    parser.add_argument("--out", default=str(ROOT / "bench" / "results.json"))
+    parser.add_argument("--out", default=str(ROOT / "benchmarks" / "results" / "results.json"))
     parser.add_argument(
         "--replay-gb", default="0.1,0.3,1", help="log sizes of the replay benchmark, GB ('' skips it)"
     )
@@ -378,6 +414,8 @@ def main() -> int:
     stream = can_stream(args.can_s)
     print("stream decoding ...", flush=True)
     decoding = stream_decoding()
+    print("candump -L parsing and PRBS generation ...", flush=True)
+    parsing = log_parsing_and_prbs()
     print("FRF and fit of a 60 s capture ...", flush=True)
     analysis = frf_and_fit_time()
     # The long real-time run (a subprocess, about 0.5 core) runs alongside the tuning sessions.
@@ -414,6 +452,7 @@ def main() -> int:
         "realtime": paced,
         "can_stream": stream,
         "stream_decoding": decoding,
+        "log_parsing_and_prbs": parsing,
         "frf_and_fit_60s": analysis,
         "long_realtime": long_run,
         "replay_scaling": replay_scaling(tuple(float(s) for s in args.replay_gb.split(",") if s))
@@ -455,6 +494,12 @@ def main() -> int:
                 decoding["numpy_frames_per_s_median"] / 1e6, decoding["cantools_frames_per_s_median"] / 1e3
             ),
             f"ratio {decoding['ratio']:.0f}x",
+        ),
+        (
+            "candump -L parse / 16-bit PRBS generation (median)",
+            f"{parsing['candump_lines_per_s_median'] / 1e3:.0f} k lines/s / "
+            f"{parsing['prbs16_generation_s_median'] * 1e3:.1f} ms",
+            f"{parsing['candump_lines']} random lines; PRBS with its cache cleared",
         ),
         (
             "FRF / fit + PI design, 60 s capture (median)",

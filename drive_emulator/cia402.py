@@ -20,28 +20,21 @@ node. Fault reset is the rising edge of controlword bit 7.
 
 from __future__ import annotations
 
-SWITCH_ON_DISABLED = "SWITCH ON DISABLED"
-READY_TO_SWITCH_ON = "READY TO SWITCH ON"
-SWITCHED_ON = "SWITCHED ON"
-OPERATION_ENABLED = "OPERATION ENABLED"
-QUICK_STOP_ACTIVE = "QUICK STOP ACTIVE"
-FAULT = "FAULT"
-
-STATUSWORD = {
-    SWITCH_ON_DISABLED: 0x0040,
-    READY_TO_SWITCH_ON: 0x0021,
-    SWITCHED_ON: 0x0023,
-    OPERATION_ENABLED: 0x0027,
-    QUICK_STOP_ACTIVE: 0x0007,
-    FAULT: 0x0008,
-}
-STATUS_REMOTE = 1 << 9
-STATUS_WARNING = 1 << 7
-STATUS_TARGET_REACHED = 1 << 10
-STATUS_INTERNAL_LIMIT = 1 << 11
-VOLTAGE_ENABLED = 1 << 4
-
-CW_FAULT_RESET = 1 << 7
+from .contract.bus import (
+    CW_FAULT_RESET,
+    FAULT,
+    OPERATION_ENABLED,
+    QUICK_STOP_ACTIVE,
+    READY_TO_SWITCH_ON,
+    STATUS_INTERNAL_LIMIT,
+    STATUS_REMOTE,
+    STATUS_TARGET_REACHED,
+    STATUS_WARNING,
+    STATUSWORD_PATTERNS,
+    SWITCH_ON_DISABLED,
+    SWITCHED_ON,
+    VOLTAGE_ENABLED,
+)
 
 
 class Cia402StateMachine:
@@ -61,7 +54,7 @@ class Cia402StateMachine:
     def statusword(
         self, warning: bool = False, internal_limit: bool = False, target_reached: bool = False
     ) -> int:
-        word = STATUSWORD[self.state] | STATUS_REMOTE
+        word = STATUSWORD_PATTERNS[self.state] | STATUS_REMOTE
         if self.state in (READY_TO_SWITCH_ON, SWITCHED_ON, OPERATION_ENABLED, QUICK_STOP_ACTIVE):
             word |= VOLTAGE_ENABLED
         if self.state in (READY_TO_SWITCH_ON, SWITCHED_ON, OPERATION_ENABLED):

@@ -11,14 +11,16 @@ from collections.abc import Iterator, Sequence
 from contextlib import contextmanager
 from pathlib import Path
 
-from .excitation import EXCITATION_KINDS
-from .firmware import CommandError
+from . import emulator_missing
+from .contract.excitation import EXCITATION_KINDS
+from .contract.plant import Plant, PlantFileError, load_plant
+from .contract.resources import packaged_plants, plant_file
 from .pacing import parse_pacing
 from .params import ParameterError, ParameterStore, parameter_table
-from .plant import Plant, PlantFileError, load_plant
-from .simulate import simulate
 
-DEFAULT_PLANT = Path(__file__).resolve().parent.parent / "plants" / "montech-belt.toml"
+DEFAULT_PLANT = "montech-belt"
+"""The packaged plant a command runs when given none."""
+PLANT_HELP = f"a packaged plant ({', '.join(packaged_plants())}) or a plant file (TOML)"
 
 
 def _progress(label: str):
@@ -43,7 +45,9 @@ def _parse_settings(plant: Plant, items: Sequence[str]) -> dict[str, object]:
 
 
 def cmd_simulate(args: argparse.Namespace) -> int:
-    plant = load_plant(args.plant)
+    from .simulate import save_npz, simulate
+
+    plant = load_plant(plant_file(args.plant))
     settings = _parse_settings(plant, args.set)
     if args.excitation:
         settings["excitation.kind"] = args.excitation
@@ -57,8 +61,6 @@ def cmd_simulate(args: argparse.Namespace) -> int:
         pacing=parse_pacing(args.pacing),
         progress=None if args.quiet else _progress("simulate"),
     )
-    from .simulate import save_npz
-
     save_npz(args.out, result, plant)
     stats, status = result.pacing, result.status
     print(
@@ -77,7 +79,7 @@ def _parse_axes(args: argparse.Namespace) -> list[tuple[int, str]]:
     for item in args.axis:
         node, sep, plant = item.partition(":")
         if not sep or not node.isdigit():
-            raise ValueError(f"--axis expects ID:PLANT, e.g. 2:plants/rigid-motor.toml (got {item!r})")
+            raise ValueError(f"--axis expects ID:PLANT, e.g. 2:rigid-motor (got {item!r})")
         axes.append((int(node), plant))
     return axes
 
@@ -112,10 +114,10 @@ def _run(args: argparse.Namespace, stop: threading.Event) -> int:
     from .emulator import DriveEmulator, EmulatorRack
 
     scale = parse_pacing(args.pacing)
-    axes = [
-        DriveEmulator.from_plant_file(plant, node_id, args.param_file if len(args.axis) <= 1 else None)
-        for node_id, plant in _parse_axes(args)
-    ]
+    axes = []
+    for node_id, spec in _parse_axes(args):
+        param_file = (args.param_file if len(args.axis) <= 1 else None) or _param_file(spec, node_id)
+        axes.append(DriveEmulator.from_plant_file(plant_file(spec), node_id, param_file))
     try:
         bus = can.Bus(interface=args.interface, channel=args.channel, bitrate=args.bitrate)
     except (can.CanError, OSError, ValueError, ImportError) as error:
@@ -167,6 +169,13 @@ def _run(args: argparse.Namespace, stop: threading.Event) -> int:
         bus.shutdown()
 
 
+def _param_file(spec: str, node_id: int) -> Path | None:
+    """Where axis `node_id` stores its parameters (0x1010) by default: None (beside the plant) for a plant
+    file, the current directory for a packaged plant named without a path (the installed package is
+    no place to write to)."""
+    return None if Path(spec).is_file() else Path(f"{Path(spec).stem}.node{node_id}.params.json")
+
+
 def build_parser() -> argparse.ArgumentParser:
     parser = argparse.ArgumentParser(
         prog="drive-emulator", description="A virtual ServoStar-style servo drive."
@@ -174,7 +183,7 @@ def build_parser() -> argparse.ArgumentParser:
     sub = parser.add_subparsers(dest="command", required=True)
 
     sim = sub.add_parser("simulate", help="run the firmware offline and write the recorded signals (npz)")
-    sim.add_argument("--plant", required=True, help="plant file (TOML)")
+    sim.add_argument("--plant", default=DEFAULT_PLANT, help=f"{PLANT_HELP}; default {DEFAULT_PLANT}")
     sim.add_argument("--duration", type=float, required=True, help="drive time, s")
     sim.add_argument(
         "--excitation", choices=[k for k in EXCITATION_KINDS if k != "off"], help="start this excitation"
@@ -195,11 +204,17 @@ def build_parser() -> argparse.ArgumentParser:
     )
     run.add_argument("--channel", default="vcan0", help="python-can channel")
     run.add_argument("--node-id", type=int, default=1, help="node id 1..127 (single axis)")
-    run.add_argument("--plant", default=str(DEFAULT_PLANT), help="plant file (single axis)")
+    run.add_argument(
+        "--plant", default=DEFAULT_PLANT, help=f"{PLANT_HELP}, single axis; default {DEFAULT_PLANT}"
+    )
     run.add_argument("--axis", action="append", default=[], metavar="ID:PLANT", help="an axis (repeatable)")
     run.add_argument("--bitrate", type=float, default=1e6, help="bit rate, bit/s (default 1000000)")
     run.add_argument("--pacing", default="realtime", help="realtime | free | a scale factor such as 0.25")
-    run.add_argument("--param-file", help="where 0x1010 stores the parameters (default: beside the plant)")
+    run.add_argument(
+        "--param-file",
+        help="where 0x1010 stores the parameters (default: beside a plant file, or "
+        "<plant>.node<id>.params.json in the current directory for a packaged plant)",
+    )
     run.set_defaults(func=cmd_run)
 
     return parser
@@ -207,6 +222,12 @@ def build_parser() -> argparse.ArgumentParser:
 
 def main(argv: Sequence[str] | None = None) -> int:
     args = build_parser().parse_args(argv)
+    missing = emulator_missing()
+    if missing is not None:
+        print(f"drive-emulator: error: {missing}", file=sys.stderr)
+        return 2
+    from .firmware import CommandError
+
     try:
         return args.func(args)
     except (PlantFileError, ParameterError, CommandError, ValueError, OSError) as error:

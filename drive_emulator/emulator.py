@@ -19,10 +19,10 @@ from pathlib import Path
 
 import can
 
+from .contract.plant import load_plant
 from .firmware import Firmware
 from .node import DriveNetwork, DriveNode
 from .pacing import Pacer, PacingStats, parse_pacing
-from .plant import load_plant
 
 FREE_RUNNING_CHUNK_TICKS = 40  # 10 ms of drive time between CAN services when free-running
 PACED_CHUNK_TICKS = 4  # 1 ms in real time

@@ -20,12 +20,15 @@ from dataclasses import dataclass
 import numpy as np
 
 from . import kernel as k
-from .current_loop import design_current_loop
-from .dynamics import discretize_plant
-from .excitation import ExcitationError, ExcitationSequence, ExcitationSpec, excitation_sequence
-from .filters import FILTER_FIELDS, FilterSpec, discrete_coefficients
+from .contract import bus
+from .contract.bus import N_FILTER_SLOTS
+from .contract.current_loop import design_current_loop
+from .contract.dynamics import discretize_plant
+from .contract.excitation import ExcitationError, ExcitationSequence, ExcitationSpec, excitation_sequence
+from .contract.filters import FILTER_FIELDS, FilterSpec, discrete_coefficients
+from .contract.plant import Plant
+from .contract.timing import TS_V
 from .params import (
-    N_FILTER_SLOTS,
     N_MULTISINE_LIST,
     DeviceStateError,
     ParameterError,
@@ -33,24 +36,8 @@ from .params import (
     Value,
     parameter_table,
 )
-from .plant import Plant
 from .recorder import Recorder
-from .timing import TS_V
 
-STATE_NAMES = {k.STATE_DISABLED: "disabled", k.STATE_ENABLED: "enabled", k.STATE_FAULT: "fault"}
-FAULT_NAMES = {
-    k.FAULT_OVERSPEED: "overspeed",
-    k.FAULT_CURRENT_CLAMP: "current_clamp_time",
-    k.FAULT_BAD_STATE: "bad_plant_state",
-    k.FAULT_HOST_HEARTBEAT: "host_heartbeat_lost",
-}
-EXCITATION_END_NAMES = {
-    k.EXC_END_NONE: "none",
-    k.EXC_END_COMPLETE: "complete",
-    k.EXC_END_DURATION: "max_duration",
-    k.EXC_END_LIMIT: "limit",
-    k.EXC_END_STOPPED: "stopped",
-}
 FRICTION_ITERATIONS = 8  # projected Gauss-Seidel sweeps when several masses have Coulomb friction
 
 
@@ -251,38 +238,38 @@ class Firmware:
         """Switch the power stage on. Refused while a fault is latched."""
         with self._lock:
             state = int(self._si[k.SI_STATE])
-            if state == k.STATE_FAULT:
+            if state == bus.STATE_FAULT:
                 raise CommandError(
                     f"cannot enable: fault latched ({', '.join(self._fault_names())}); clear it first"
                 )
-            if state == k.STATE_DISABLED:
+            if state == bus.STATE_DISABLED:
                 self._reset_controllers()
-                self._si[k.SI_STATE] = k.STATE_ENABLED
+                self._si[k.SI_STATE] = bus.STATE_ENABLED
 
     def disable(self) -> None:
         """Switch the power stage off (the motor coasts) and stop any excitation."""
         with self._lock:
-            self._stop_excitation(k.EXC_END_STOPPED)
-            if self._si[k.SI_STATE] == k.STATE_ENABLED:
-                self._si[k.SI_STATE] = k.STATE_DISABLED
+            self._stop_excitation(bus.EXC_END_STOPPED)
+            if self._si[k.SI_STATE] == bus.STATE_ENABLED:
+                self._si[k.SI_STATE] = bus.STATE_DISABLED
                 self._reset_controllers()
 
     def clear_faults(self) -> None:
         """Reset latched faults; the drive comes back disabled (a fault still present trips again)."""
         with self._lock:
-            if self._si[k.SI_STATE] == k.STATE_FAULT:
-                self._si[k.SI_STATE] = k.STATE_DISABLED
+            if self._si[k.SI_STATE] == bus.STATE_FAULT:
+                self._si[k.SI_STATE] = bus.STATE_DISABLED
             self._si[k.SI_FAULTS] = 0
             self._si[k.SI_CLAMP_RUN] = 0
 
     def raise_fault(self, fault_bit: int) -> None:
         """Latch a fault from outside the loop (the CAN node's host-heartbeat watchdog)."""
         with self._lock:
-            if fault_bit not in FAULT_NAMES:
-                raise ValueError(f"unknown fault bit {fault_bit} (known: {sorted(FAULT_NAMES)})")
+            if fault_bit not in bus.FAULT_NAMES:
+                raise ValueError(f"unknown fault bit {fault_bit} (known: {sorted(bus.FAULT_NAMES)})")
             was_exciting = self.exciting
-            self._stop_excitation(k.EXC_END_STOPPED)
-            self._si[k.SI_STATE] = k.STATE_FAULT
+            self._stop_excitation(bus.EXC_END_STOPPED)
+            self._si[k.SI_STATE] = bus.STATE_FAULT
             self._si[k.SI_FAULTS] |= fault_bit
             self._reset_controllers()
         self._notify("fault")
@@ -310,7 +297,7 @@ class Firmware:
             injection: |command| + |offset| + peak) or the current limit (current injection: peak).
         """
         with self._lock:
-            if self._si[k.SI_STATE] != k.STATE_ENABLED:
+            if self._si[k.SI_STATE] != bus.STATE_ENABLED:
                 raise ExcitationRefused("excitation refused: the drive is not enabled")
             spec = self.excitation_spec()
             if spec.kind == "off":
@@ -340,13 +327,13 @@ class Firmware:
                 sequence.end
             ]
             self._si[k.SI_EXC_K] = 0
-            self._si[k.SI_EXC_END] = k.EXC_END_NONE
+            self._si[k.SI_EXC_END] = bus.EXC_END_NONE
             self._si[k.SI_EXC_ON] = 1
             return sequence
 
     def stop_excitation(self) -> None:
         with self._lock:
-            self._stop_excitation(k.EXC_END_STOPPED)
+            self._stop_excitation(bus.EXC_END_STOPPED)
 
     def _stop_excitation(self, reason: int) -> None:
         if self._si[k.SI_EXC_ON]:
@@ -380,7 +367,7 @@ class Firmware:
                 event = self._si[k.SI_EVENTS] != 0
             remaining -= done
             if event:
-                if before[0] != k.STATE_FAULT and self._si[k.SI_STATE] == k.STATE_FAULT:
+                if before[0] != bus.STATE_FAULT and self._si[k.SI_STATE] == bus.STATE_FAULT:
                     self._notify("fault")
                 if before[1] and not self._si[k.SI_EXC_ON]:
                     self._notify("excitation_end")
@@ -431,14 +418,14 @@ class Firmware:
 
     def _fault_names(self) -> tuple[str, ...]:
         bits = int(self._si[k.SI_FAULTS])
-        return tuple(name for bit, name in FAULT_NAMES.items() if bits & bit)
+        return tuple(name for bit, name in bus.FAULT_NAMES.items() if bits & bit)
 
     def status(self) -> DriveStatus:
         with self._lock:
             last = (int(self._si[k.SI_REC_POS]) - 1) % self.recorder.capacity
             written = self._si[k.SI_REC_POS] > 0
             return DriveStatus(
-                state=STATE_NAMES[int(self._si[k.SI_STATE])],
+                state=bus.DRIVE_STATE_NAMES[int(self._si[k.SI_STATE])],
                 faults=self._fault_names(),
                 fault_bits=int(self._si[k.SI_FAULTS]),
                 tick=int(self._si[k.SI_TICK]),
@@ -447,7 +434,7 @@ class Firmware:
                 current_command=float(self.recorder.samples[k.REC_I_CMD, last]) if written else 0.0,
                 position=float(self.recorder.samples[k.REC_THETA, last]) if written else 0.0,
                 exciting=bool(self._si[k.SI_EXC_ON]),
-                excitation_end=EXCITATION_END_NAMES[int(self._si[k.SI_EXC_END])],
+                excitation_end=bus.EXCITATION_END_NAMES[int(self._si[k.SI_EXC_END])],
                 clamp_ticks=int(self._si[k.SI_CLAMP_RUN]),
             )
 

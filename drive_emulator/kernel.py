@@ -15,25 +15,18 @@ import math
 import numba
 import numpy as np
 
-from .timing import STEPS_PER_TICK, TS_V
-
-# drive states
-STATE_DISABLED = 0
-STATE_ENABLED = 1
-STATE_FAULT = 2
-
-# fault bits (latched in SI_FAULTS)
-FAULT_OVERSPEED = 1
-FAULT_CURRENT_CLAMP = 2
-FAULT_BAD_STATE = 4
-FAULT_HOST_HEARTBEAT = 8
-
-# why the excitation ended (SI_EXC_END)
-EXC_END_NONE = 0
-EXC_END_COMPLETE = 1  # a chirp reached its end
-EXC_END_DURATION = 2  # excitation.max_duration_s
-EXC_END_LIMIT = 3  # velocity limit exceeded or current command clamped
-EXC_END_STOPPED = 4  # stopped by command, disable or fault
+from .contract.bus import (
+    EXC_END_COMPLETE,
+    EXC_END_DURATION,
+    EXC_END_LIMIT,
+    EXC_END_STOPPED,
+    FAULT_BAD_STATE,
+    FAULT_CURRENT_CLAMP,
+    FAULT_OVERSPEED,
+    STATE_ENABLED,
+    STATE_FAULT,
+)
+from .contract.timing import STEPS_PER_TICK, TS_V
 
 # excitation playback (CFG_EXC_END)
 EXC_REPEAT = 0

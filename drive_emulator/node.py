@@ -49,6 +49,7 @@ import canopen
 from canopen.network import MessageListener
 from canopen.nmt import NmtSlave
 from canopen.sdo import SdoAbortedError, SdoServer
+from canopen.sdo.constants import ABORT_APPLICATION_DEVICE_STATE as ABORT_WRONG_STATE
 from canopen.sdo.constants import (
     ABORT_GENERAL_ERROR,
     ABORT_INVALID_COMMAND_SPECIFIER,
@@ -60,30 +61,20 @@ from canopen.sdo.constants import (
 )
 
 from . import cia402
-from . import kernel as k
-from .firmware import EXCITATION_END_NAMES, CommandError, DriveStatus, Firmware
-from .object_dictionary import (
-    build_object_dictionary,
-    decode_value,
-    encode_value,
-    parameter_addresses,
-    velocity_from_bus,
-    velocity_to_bus,
-)
+from .contract import bus
+from .contract.bus import velocity_from_bus, velocity_to_bus
+from .contract.stream import frame_bits_worst_case, pack_current_frames, pack_velocity_frames, stream_bus_load
+from .firmware import CommandError, DriveStatus, Firmware
+from .object_dictionary import build_object_dictionary, decode_value, encode_value, parameter_addresses
 from .params import (
     DeviceStateError,
     ParameterError,
     ParameterRangeError,
     ReadOnlyParameterError,
 )
-from .stream import frame_bits_worst_case, pack_current_frames, pack_velocity_frames, stream_bus_load
 
 logger = logging.getLogger(__name__)
 
-ABORT_WRONG_STATE = 0x0800_0022  # data cannot be transferred because of the present device state
-SIGNATURE_SAVE = 0x65766173  # "save" little-endian
-SIGNATURE_LOAD = 0x64616F6C  # "load"
-PROFILE_VELOCITY_MODE = 3
 TPDO1_PERIOD_TICKS = 40  # statusword + velocity actual every 10 ms of drive time ...
 TPDO1_INHIBIT_S = 0.010  # ... and at most every 10 ms of wall time (CiA 301 inhibit time)
 TX_QUEUE_S = 0.005  # bus time the transmit queue holds before the sender waits
@@ -92,18 +83,16 @@ SEND_RETRY_S = 0.0005  # pause before the next attempt when the transmit queue i
 BUS_UNUSABLE_S = 1.0  # a bus that takes no frame for this long is unusable: frames are given up
 NOTIFIER_CYCLE_S = 0.1  # the receive thread notices a stop within this time
 MAX_STREAM_BUS_SHARE = 0.60
-STREAM_DECIMATIONS = (1, 2, 4, 8)
 
 # EMCY per fault bit: (CiA error code, error register bits besides bit 0 "generic")
 EMCY_CODES = {
-    k.FAULT_OVERSPEED: (0x8400, 1 << 5),  # velocity speed controller; device profile specific
-    k.FAULT_CURRENT_CLAMP: (0x2310, 1 << 1),  # continuous over-current at the outputs; current
-    k.FAULT_BAD_STATE: (0x6100, 1 << 7),  # internal software; manufacturer specific
-    k.FAULT_HOST_HEARTBEAT: (0x8130, 1 << 4),  # life guard / heartbeat error; communication
+    bus.FAULT_OVERSPEED: (0x8400, 1 << 5),  # velocity speed controller; device profile specific
+    bus.FAULT_CURRENT_CLAMP: (0x2310, 1 << 1),  # continuous over-current at the outputs; current
+    bus.FAULT_BAD_STATE: (0x6100, 1 << 7),  # internal software; manufacturer specific
+    bus.FAULT_HOST_HEARTBEAT: (0x8130, 1 << 4),  # life guard / heartbeat error; communication
 }
-EXCITATION_END_CODES = {name: code for code, name in EXCITATION_END_NAMES.items()}
-SESSION_CLOSED, SESSION_OPEN = 0, 1
-SESSION_NONE, SESSION_CMD_OPEN, SESSION_CMD_COMMIT, SESSION_CMD_ABORT = 0, 1, 2, 3
+EXCITATION_END_CODES = {name: code for code, name in bus.EXCITATION_END_NAMES.items()}
+DRIVE_STATE_CODES = {name: code for code, name in bus.DRIVE_STATE_NAMES.items()}
 
 
 @dataclass
@@ -360,7 +349,7 @@ class DriveNode:
         self.bitrate = network.bitrate
         self.od = build_object_dictionary(firmware.plant, node_id)
         self.local = canopen.LocalNode(node_id, self.od)
-        self.local.sdo = RobustSdoServer(0x600 + node_id, 0x580 + node_id, self.local)
+        self.local.sdo = RobustSdoServer(bus.COB_SDO_RX + node_id, bus.COB_SDO_TX + node_id, self.local)
         # the heartbeat producer on the drive's timer; 0x1017 writes reach the new NMT slave
         self.local._write_callbacks.remove(self.local.nmt.on_write)
         self.local.nmt = TimerHeartbeatNmtSlave(node_id, self.local)
@@ -369,7 +358,7 @@ class DriveNode:
         self.local.add_write_callback(self._on_write)
         self._lock = threading.RLock()
         self.cia = cia402.Cia402StateMachine()
-        self._mode = PROFILE_VELOCITY_MODE
+        self._mode = bus.MODE_PROFILE_VELOCITY
         self._target_velocity = 0.0
         self._error_code = 0
         self._last_error = ""
@@ -404,7 +393,7 @@ class DriveNode:
         network.add_node(self.local)
         # NMT goes through _on_nmt, which checks the frame before canopen's NMT slave sees it
         network.unsubscribe(0, self.local.nmt.on_command)
-        network.subscribe(0x200 + node_id, self._on_rpdo1)
+        network.subscribe(bus.COB_RPDO1 + node_id, self._on_rpdo1)
         network.subscribe(0, self._on_nmt)
 
     # ------------------------------------------------------------------ boot and shutdown
@@ -418,10 +407,10 @@ class DriveNode:
         """Disable the drive, send the final heartbeat state, leave the network."""
         with self._lock:
             self.firmware.disable()
-            self.cia.state = cia402.SWITCH_ON_DISABLED
+            self.cia.state = bus.SWITCH_ON_DISABLED
         self.local.nmt.stop_heartbeat()
         self.network.transmit([self._heartbeat()], self.counters)  # the last heartbeat
-        self.network.unsubscribe(0x200 + self.node_id, self._on_rpdo1)
+        self.network.unsubscribe(bus.COB_RPDO1 + self.node_id, self._on_rpdo1)
         self.network.unsubscribe(0, self._on_nmt)
         self._unsubscribe_consumer()
         self.network.subscribe(0, self.local.nmt.on_command)  # as remove_network() expects to find it
@@ -436,52 +425,58 @@ class DriveNode:
     def _register_objects(self) -> None:
         fw = self.firmware
         r, w = self._readers, self._writers
-        r[(0x1001, 0)] = self._error_register
-        r[(0x603F, 0)] = lambda: self._error_code
-        r[(0x6040, 0)] = lambda: self.cia.controlword
-        w[(0x6040, 0)] = self._write_controlword
-        r[(0x6041, 0)] = self.statusword
-        r[(0x6060, 0)] = lambda: self._mode
-        w[(0x6060, 0)] = self._write_mode
-        r[(0x6061, 0)] = lambda: self._mode
-        r[(0x606C, 0)] = lambda: velocity_to_bus(fw.status().velocity)
-        r[(0x6078, 0)] = lambda: round(1000.0 * fw.status().current / fw.plant.motor.i_max)
-        r[(0x60FF, 0)] = lambda: velocity_to_bus(self._target_velocity)
-        w[(0x60FF, 0)] = self._write_target_velocity
-        r[(0x607F, 0)] = lambda: velocity_to_bus(float(fw.get("limits.velocity")))
-        w[(0x607F, 0)] = lambda raw: self._set_parameters({"limits.velocity": velocity_from_bus(int(raw))})
-        r[(0x1010, 1)] = lambda: 1  # saves on command
-        w[(0x1010, 1)] = self._write_store
-        r[(0x1011, 1)] = lambda: 1
-        w[(0x1011, 1)] = self._write_restore
-        r[(0x1016, 1)] = lambda: (self._consumer_id << 16) | round(self._consumer_time_s * 1000)
-        w[(0x1016, 1)] = self._write_consumer
-        r[(0x2100, 1)] = lambda: SESSION_NONE
-        w[(0x2100, 1)] = self._write_session
-        r[(0x2100, 2)] = lambda: SESSION_OPEN if self._session_snapshot is not None else SESSION_CLOSED
-        r[(0x2100, 3)] = lambda: self._session_owner
-        r[(0x2110, 1)] = lambda: int(fw.exciting)
-        w[(0x2110, 1)] = self._write_excitation
-        r[(0x2110, 2)] = lambda: int(fw.exciting)
-        r[(0x2110, 3)] = lambda: EXCITATION_END_CODES[fw.status().excitation_end]
-        r[(0x2110, 4)] = lambda: self._excitation_start_tick & 0xFFFFFFFF
-        r[(0x2120, 1)] = lambda: int(self._stream_enabled)
-        w[(0x2120, 1)] = lambda raw: self._configure_stream(enabled=_flag("stream.enable", raw))
-        r[(0x2120, 2)] = lambda: self._stream_decimation
-        w[(0x2120, 2)] = lambda raw: self._configure_stream(decimation=int(raw))
-        r[(0x2120, 3)] = lambda: int(self._stream_current)
-        w[(0x2120, 3)] = lambda raw: self._configure_stream(
+        r[bus.ERROR_REGISTER.key] = self._error_register
+        r[bus.ERROR_CODE.key] = lambda: self._error_code
+        r[bus.CONTROLWORD.key] = lambda: self.cia.controlword
+        w[bus.CONTROLWORD.key] = self._write_controlword
+        r[bus.STATUSWORD.key] = self.statusword
+        r[bus.MODES_OF_OPERATION.key] = lambda: self._mode
+        w[bus.MODES_OF_OPERATION.key] = self._write_mode
+        r[bus.MODES_OF_OPERATION_DISPLAY.key] = lambda: self._mode
+        r[bus.VELOCITY_ACTUAL_VALUE.key] = lambda: velocity_to_bus(fw.status().velocity)
+        r[bus.CURRENT_ACTUAL_VALUE.key] = lambda: round(1000.0 * fw.status().current / fw.plant.motor.i_max)
+        r[bus.TARGET_VELOCITY.key] = lambda: velocity_to_bus(self._target_velocity)
+        w[bus.TARGET_VELOCITY.key] = self._write_target_velocity
+        r[bus.MAX_PROFILE_VELOCITY.key] = lambda: velocity_to_bus(float(fw.get("limits.velocity")))
+        w[bus.MAX_PROFILE_VELOCITY.key] = lambda raw: self._set_parameters(
+            {"limits.velocity": velocity_from_bus(int(raw))}
+        )
+        r[bus.STORE_PARAMETERS.key] = lambda: 1  # saves on command
+        w[bus.STORE_PARAMETERS.key] = self._write_store
+        r[bus.RESTORE_DEFAULT_PARAMETERS.key] = lambda: 1
+        w[bus.RESTORE_DEFAULT_PARAMETERS.key] = self._write_restore
+        r[bus.CONSUMER_HEARTBEAT_TIME.key] = lambda: bus.consumer_heartbeat_entry(
+            self._consumer_id, round(self._consumer_time_s * 1000)
+        )
+        w[bus.CONSUMER_HEARTBEAT_TIME.key] = self._write_consumer
+        r[bus.SESSION_COMMAND.key] = lambda: bus.SESSION_CMD_NONE
+        w[bus.SESSION_COMMAND.key] = self._write_session
+        r[bus.SESSION_STATE.key] = lambda: (
+            bus.SESSION_OPEN if self._session_snapshot is not None else bus.SESSION_CLOSED
+        )
+        r[bus.SESSION_OWNER.key] = lambda: self._session_owner
+        r[bus.EXCITATION_COMMAND.key] = lambda: int(fw.exciting)
+        w[bus.EXCITATION_COMMAND.key] = self._write_excitation
+        r[bus.EXCITATION_RUNNING.key] = lambda: int(fw.exciting)
+        r[bus.EXCITATION_END_REASON.key] = lambda: EXCITATION_END_CODES[fw.status().excitation_end]
+        r[bus.EXCITATION_START_TICK.key] = lambda: self._excitation_start_tick & 0xFFFFFFFF
+        r[bus.STREAM_ENABLE.key] = lambda: int(self._stream_enabled)
+        w[bus.STREAM_ENABLE.key] = lambda raw: self._configure_stream(enabled=_flag("stream.enable", raw))
+        r[bus.STREAM_DECIMATION.key] = lambda: self._stream_decimation
+        w[bus.STREAM_DECIMATION.key] = lambda raw: self._configure_stream(decimation=int(raw))
+        r[bus.STREAM_INCLUDE_CURRENT.key] = lambda: int(self._stream_current)
+        w[bus.STREAM_INCLUDE_CURRENT.key] = lambda raw: self._configure_stream(
             include_current=_flag("stream.include_current", raw)
         )
-        r[(0x2120, 4)] = lambda: self.counters.frames & 0xFFFFFFFF
-        r[(0x2120, 5)] = lambda: self.frames_lost & 0xFFFFFFFF
-        r[(0x2120, 6)] = lambda: self._stream_start_tick & 0xFFFFFFFF
-        r[(0x2120, 7)] = lambda: self.counters.waits & 0xFFFFFFFF
-        r[(0x2120, 8)] = lambda: round(self.counters.wait_s * 1000.0) & 0xFFFFFFFF
-        r[(0x2130, 1)] = lambda: {"disabled": 0, "enabled": 1, "fault": 2}[fw.status().state]
-        r[(0x2130, 2)] = lambda: fw.status().fault_bits
-        r[(0x2130, 3)] = lambda: fw.status().tick & 0xFFFFFFFF
-        r[(0x2130, 4)] = lambda: self._last_error[:255] or "none"
+        r[bus.STREAM_FRAMES_SENT.key] = lambda: self.counters.frames & 0xFFFFFFFF
+        r[bus.STREAM_FRAMES_LOST.key] = lambda: self.frames_lost & 0xFFFFFFFF
+        r[bus.STREAM_START_TICK.key] = lambda: self._stream_start_tick & 0xFFFFFFFF
+        r[bus.STREAM_SEND_WAITS.key] = lambda: self.counters.waits & 0xFFFFFFFF
+        r[bus.STREAM_SEND_WAIT_MS.key] = lambda: round(self.counters.wait_s * 1000.0) & 0xFFFFFFFF
+        r[bus.DRIVE_STATUS_STATE.key] = lambda: DRIVE_STATE_CODES[fw.status().state]
+        r[bus.DRIVE_STATUS_FAULTS.key] = lambda: fw.status().fault_bits
+        r[bus.DRIVE_STATUS_TICK.key] = lambda: fw.status().tick & 0xFFFFFFFF
+        r[bus.DRIVE_STATUS_LAST_ERROR.key] = lambda: self._last_error[:255] or "none"
 
     def _on_read(self, index: int, subindex: int, od: object) -> object | None:
         spec = self._params_at.get((index, subindex))
@@ -542,15 +537,15 @@ class DriveNode:
             self.firmware.command_velocity(self._target_velocity)
         elif was_powered and not self.cia.powered:
             self.firmware.disable()
-        if self.cia.state == cia402.QUICK_STOP_ACTIVE:
+        if self.cia.state == bus.QUICK_STOP_ACTIVE:
             self.firmware.command_velocity(0.0)
 
     def _write_mode(self, raw: object) -> None:
-        if int(raw) != PROFILE_VELOCITY_MODE:
+        if int(raw) != bus.MODE_PROFILE_VELOCITY:
             raise ParameterRangeError(
                 "modes_of_operation", f"mode {int(raw)} is not supported (only 3, profile velocity)", None
             )
-        self._mode = PROFILE_VELOCITY_MODE
+        self._mode = bus.MODE_PROFILE_VELOCITY
 
     def _write_target_velocity(self, raw: object) -> None:
         velocity = velocity_from_bus(int(raw))
@@ -562,7 +557,7 @@ class DriveNode:
                 velocity > 0,
             )
         self._target_velocity = velocity
-        if self.cia.state == cia402.OPERATION_ENABLED:
+        if self.cia.state == bus.OPERATION_ENABLED:
             self.firmware.command_velocity(velocity)
 
     def _error_register(self) -> int:
@@ -587,12 +582,12 @@ class DriveNode:
 
     # ------------------------------------------------------------------ store / restore
     def _write_store(self, raw: object) -> None:
-        if int(raw) != SIGNATURE_SAVE:
+        if int(raw) != bus.STORE_SIGNATURE:
             raise SdoAbortedError(ABORT_STORE_APPLICATION)
         self._store()
 
     def _write_restore(self, raw: object) -> None:
-        if int(raw) != SIGNATURE_LOAD:
+        if int(raw) != bus.RESTORE_SIGNATURE:
             raise SdoAbortedError(ABORT_STORE_APPLICATION)
         defaults = {spec.name: spec.default for spec in self.firmware.params.specs if spec.writable}
         self.firmware.set_parameters(defaults)
@@ -642,7 +637,7 @@ class DriveNode:
     # ------------------------------------------------------------------ host heartbeat
     def _write_consumer(self, raw: object) -> None:
         value = int(raw)
-        producer, time_ms = (value >> 16) & 0xFF, value & 0xFFFF
+        producer, time_ms = bus.split_consumer_heartbeat_entry(value)
         if self._session_snapshot is not None:
             raise DeviceStateError(
                 "consumer_heartbeat",
@@ -661,7 +656,7 @@ class DriveNode:
         self._consumer_id = producer
         self._consumer_time_s = time_ms / 1000.0
         if self._watchdog_armed:
-            self.network.subscribe(0x700 + producer, self._on_host_heartbeat)
+            self.network.subscribe(bus.COB_HEARTBEAT + producer, self._on_host_heartbeat)
 
     @property
     def _watchdog_armed(self) -> bool:
@@ -669,7 +664,7 @@ class DriveNode:
 
     def _unsubscribe_consumer(self) -> None:
         if self._watchdog_armed:
-            self.network.unsubscribe(0x700 + self._consumer_id, self._on_host_heartbeat)
+            self.network.unsubscribe(bus.COB_HEARTBEAT + self._consumer_id, self._on_host_heartbeat)
 
     def _on_host_heartbeat(self, can_id: int, data: bytes, timestamp: float) -> None:
         if len(data) == 1:  # a heartbeat carries exactly the NMT state byte
@@ -692,12 +687,12 @@ class DriveNode:
             self.firmware.stop_excitation()
             if in_session:
                 self._restore_session()
-            self.firmware.raise_fault(k.FAULT_HOST_HEARTBEAT)
+            self.firmware.raise_fault(bus.FAULT_HOST_HEARTBEAT)
 
     # ------------------------------------------------------------------ commissioning session
     def _write_session(self, raw: object) -> None:
         command = int(raw)
-        if command == SESSION_CMD_OPEN:
+        if command == bus.SESSION_CMD_OPEN:
             if self._session_snapshot is not None:
                 raise DeviceStateError(
                     "session",
@@ -714,13 +709,13 @@ class DriveNode:
                 self._host_last_seen = time.monotonic()
             self._session_snapshot = self.firmware.params.as_dict(writable_only=True)
             self._session_owner = self._consumer_id
-        elif command in (SESSION_CMD_COMMIT, SESSION_CMD_ABORT):
+        elif command in (bus.SESSION_CMD_COMMIT, bus.SESSION_CMD_ABORT):
             if self._session_snapshot is None:
                 raise DeviceStateError("session", "no commissioning session is open")
-            if command == SESSION_CMD_ABORT:
+            if command == bus.SESSION_CMD_ABORT:
                 self._restore_session()
             self._close_session()
-        elif command != SESSION_NONE:
+        elif command != bus.SESSION_CMD_NONE:
             raise ParameterRangeError("session", f"session command {command} is not 0..3", None)
 
     def _restore_session(self) -> None:
@@ -746,7 +741,7 @@ class DriveNode:
     ) -> None:
         new_decimation = self._stream_decimation if decimation is None else decimation
         new_current = self._stream_current if include_current is None else include_current
-        if new_decimation not in STREAM_DECIMATIONS:
+        if new_decimation not in bus.STREAM_DECIMATIONS:
             raise ParameterRangeError(
                 "stream.decimation", f"decimation {new_decimation} is not 1, 2, 4 or 8", None
             )
@@ -785,7 +780,7 @@ class DriveNode:
         if data[0] == 0x81:  # reset node: power-on values (defaults, then the stored set), boot again
             with self._lock:
                 self.firmware.disable()
-                self.cia.state = cia402.SWITCH_ON_DISABLED
+                self.cia.state = bus.SWITCH_ON_DISABLED
                 self.firmware.stop_excitation()
                 self._reset_communication()
                 defaults = {spec.name: spec.default for spec in self.firmware.params.specs if spec.writable}
@@ -805,7 +800,7 @@ class DriveNode:
         elif data[0] == 0x02 and self.cia.powered:  # NMT stop: no more control over the bus
             with self._lock:
                 self.firmware.disable()
-                self.cia.state = cia402.SWITCH_ON_DISABLED
+                self.cia.state = bus.SWITCH_ON_DISABLED
 
     def _reset_communication(self) -> None:
         """Power-on values of the communication objects: the watchdog disarmed (0x1016 = 0), so an open
@@ -814,14 +809,16 @@ class DriveNode:
             self._restore_session()
             # the host that was tuning no longer holds the drive: nothing it wrote or runs may go on
             self.firmware.disable()
-            self.cia.state = cia402.SWITCH_ON_DISABLED
+            self.cia.state = bus.SWITCH_ON_DISABLED
             self._stream_enabled = False
         self._unsubscribe_consumer()
         self._consumer_id, self._consumer_time_s, self._host_last_seen = 0, 0.0, None
 
     def _heartbeat(self) -> can.Message:
         return can.Message(
-            arbitration_id=0x700 + self.node_id, data=[self.local.nmt._state], is_extended_id=False
+            arbitration_id=bus.COB_HEARTBEAT + self.node_id,
+            data=[self.local.nmt._state],
+            is_extended_id=False,
         )
 
     def service(self) -> None:
@@ -855,13 +852,15 @@ class DriveNode:
             for j in range(ticks.size):
                 messages.append(
                     can.Message(
-                        arbitration_id=0x280 + self.node_id, data=velocity[j].tobytes(), is_extended_id=False
+                        arbitration_id=bus.COB_VELOCITY_STREAM + self.node_id,
+                        data=velocity[j].tobytes(),
+                        is_extended_id=False,
                     )
                 )
                 if current is not None:
                     messages.append(
                         can.Message(
-                            arbitration_id=0x380 + self.node_id,
+                            arbitration_id=bus.COB_CURRENT_STREAM + self.node_id,
                             data=current[j].tobytes(),
                             is_extended_id=False,
                         )
@@ -872,7 +871,9 @@ class DriveNode:
             self._next_tpdo1_tick = last_tick + TPDO1_PERIOD_TICKS
             self._tpdo1_inhibit_until = now + TPDO1_INHIBIT_S
             data = struct.pack("<Hi", self.statusword(), velocity_to_bus(float(signals.v[-1])))
-            messages.append(can.Message(arbitration_id=0x180 + self.node_id, data=data, is_extended_id=False))
+            messages.append(
+                can.Message(arbitration_id=bus.COB_TPDO1 + self.node_id, data=data, is_extended_id=False)
+            )
         return messages
 
     @property

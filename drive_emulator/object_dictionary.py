@@ -2,7 +2,7 @@
 
 The dictionary is a ``canopen.objectdictionary.ObjectDictionary``; the CAN node (server) and the host
 (client, ``canopen.RemoteNode``) both use it, the host through the EDS file (CiA 306) that ``main``
-writes to ``dbc/servostar-emu.eds``.
+writes to the package (``contract/data/servostar-emu.eds``) and to its published copy ``dbc/``.
 
 Index layout
 ------------
@@ -74,8 +74,16 @@ import canopen
 from canopen.objectdictionary import ObjectDictionary, ODArray, ODRecord, ODVariable
 from canopen.objectdictionary import datatypes as dt
 
+from .contract.bus import (
+    DEVICE_TYPE_CIA402_SERVO,
+    MODE_PROFILE_VELOCITY,
+    STREAM_DECIMATIONS,
+    ObjectAddress,
+    velocity_to_bus,
+)
+from .contract.plant import Plant, load_plant
+from .contract.resources import EDS_FILE, EDS_NAME, plant_file
 from .params import ParameterRangeError, ParameterSpec, ParameterTypeError, parameter_table
-from .plant import Plant, load_plant
 
 GROUP_INDEX: dict[str, int] = {
     "velocity_loop": 0x2000,
@@ -92,8 +100,6 @@ GROUP_INDEX: dict[str, int] = {
 }
 """Object index of each parameter group's RECORD."""
 
-DEVICE_TYPE_CIA402_SERVO = 0x00020192
-"""0x1000: device profile 402 (low word), type servo drive (0x0002 in the high word)."""
 DEVICE_NAME = "ServoStar-emu virtual servo drive (velocity loop tuning)"
 HARDWARE_VERSION = "virtual"
 SOFTWARE_VERSION = "0.1.0"
@@ -108,81 +114,9 @@ BAUD_RATES = (125_000, 250_000, 500_000, 1_000_000)
 N_RX_PDO = 4
 N_TX_PDO = 4
 HEARTBEAT_PRODUCER_MS = 100
-MODE_PROFILE_VELOCITY = 3
-STORE_SIGNATURE = int.from_bytes(b"save", "little")
-"""Value written to 0x1010 sub1 to store all parameters (the ASCII bytes "save" in bus order)."""
-RESTORE_SIGNATURE = int.from_bytes(b"load", "little")
-"""Value written to 0x1011 sub1 to restore all default parameters."""
-STREAM_DECIMATIONS = (1, 2, 4, 8)
-
-BUS_ENCODER_COUNTS = 2**20
-BUS_VELOCITY_PERIOD_S = 250e-6
-VELOCITY_UNIT_RAD_S = 2.0 * math.pi / BUS_ENCODER_COUNTS / BUS_VELOCITY_PERIOD_S
-"""One bus velocity unit (0x606C, 0x607F, 0x60FF) in rad/s: one increment of 2^20 per 250 us."""
-
 _INT32_RANGE = (-(2**31), 2**31 - 1)
 _REAL32_MAX = struct.unpack("<f", b"\xff\xff\x7f\x7f")[0]
 _SUB0_NAME = "Highest sub-index supported"
-
-
-@dataclass(frozen=True)
-class ObjectAddress:
-    """Where an object lives: index, subindex and the parameter-table row it carries.
-
-    Attributes
-    ----------
-    index, subindex : int
-    parameter : str or None
-        Name of the parameter-table row, None for a standard or session object.
-    """
-
-    index: int
-    subindex: int
-    parameter: str | None = None
-
-
-# Addresses of the standard and session objects, for the node and the host.
-DEVICE_TYPE = ObjectAddress(0x1000, 0)
-ERROR_REGISTER = ObjectAddress(0x1001, 0)
-MANUFACTURER_DEVICE_NAME = ObjectAddress(0x1008, 0)
-MANUFACTURER_HARDWARE_VERSION = ObjectAddress(0x1009, 0)
-MANUFACTURER_SOFTWARE_VERSION = ObjectAddress(0x100A, 0)
-STORE_PARAMETERS = ObjectAddress(0x1010, 1)
-RESTORE_DEFAULT_PARAMETERS = ObjectAddress(0x1011, 1)
-CONSUMER_HEARTBEAT_TIME = ObjectAddress(0x1016, 1)
-PRODUCER_HEARTBEAT_TIME = ObjectAddress(0x1017, 0)
-IDENTITY_VENDOR_ID = ObjectAddress(0x1018, 1)
-IDENTITY_PRODUCT_CODE = ObjectAddress(0x1018, 2)
-IDENTITY_REVISION = ObjectAddress(0x1018, 3)
-IDENTITY_SERIAL = ObjectAddress(0x1018, 4)
-ERROR_CODE = ObjectAddress(0x603F, 0)
-CONTROLWORD = ObjectAddress(0x6040, 0)
-STATUSWORD = ObjectAddress(0x6041, 0)
-MODES_OF_OPERATION = ObjectAddress(0x6060, 0)
-MODES_OF_OPERATION_DISPLAY = ObjectAddress(0x6061, 0)
-VELOCITY_ACTUAL_VALUE = ObjectAddress(0x606C, 0)
-CURRENT_ACTUAL_VALUE = ObjectAddress(0x6078, 0)
-MAX_PROFILE_VELOCITY = ObjectAddress(0x607F, 0)
-TARGET_VELOCITY = ObjectAddress(0x60FF, 0)
-SESSION_COMMAND = ObjectAddress(0x2100, 1)
-SESSION_STATE = ObjectAddress(0x2100, 2)
-SESSION_OWNER = ObjectAddress(0x2100, 3)
-EXCITATION_COMMAND = ObjectAddress(0x2110, 1)
-EXCITATION_RUNNING = ObjectAddress(0x2110, 2)
-EXCITATION_END_REASON = ObjectAddress(0x2110, 3)
-EXCITATION_START_TICK = ObjectAddress(0x2110, 4)
-STREAM_ENABLE = ObjectAddress(0x2120, 1)
-STREAM_DECIMATION = ObjectAddress(0x2120, 2)
-STREAM_INCLUDE_CURRENT = ObjectAddress(0x2120, 3)
-STREAM_FRAMES_SENT = ObjectAddress(0x2120, 4)
-STREAM_FRAMES_LOST = ObjectAddress(0x2120, 5)
-STREAM_START_TICK = ObjectAddress(0x2120, 6)
-STREAM_SEND_WAITS = ObjectAddress(0x2120, 7)
-STREAM_SEND_WAIT_MS = ObjectAddress(0x2120, 8)
-DRIVE_STATUS_STATE = ObjectAddress(0x2130, 1)
-DRIVE_STATUS_FAULTS = ObjectAddress(0x2130, 2)
-DRIVE_STATUS_TICK = ObjectAddress(0x2130, 3)
-DRIVE_STATUS_LAST_ERROR = ObjectAddress(0x2130, 4)
 
 
 @dataclass(frozen=True)
@@ -392,39 +326,6 @@ def _standard_objects(table: Iterable[ParameterSpec]) -> dict[int, _Entry | _Com
             pdo=True,
         ),
     }
-
-
-def velocity_to_bus(rad_s: float) -> int:
-    """Velocity in rad/s -> bus velocity units (increments of 2^20/rev per 250 us), rounded.
-
-    Raises
-    ------
-    ValueError
-        If the velocity is not finite or does not fit INTEGER32.
-    """
-    if not math.isfinite(rad_s):
-        raise ValueError(f"velocity {rad_s!r} is not finite")
-    units = round(rad_s / VELOCITY_UNIT_RAD_S)
-    if not _INT32_RANGE[0] <= units <= _INT32_RANGE[1]:
-        raise ValueError(f"velocity {rad_s:g} rad/s does not fit INTEGER32 bus units")
-    return int(units)
-
-
-def velocity_from_bus(units: int) -> float:
-    """Bus velocity units -> rad/s."""
-    return int(units) * VELOCITY_UNIT_RAD_S
-
-
-def consumer_heartbeat_entry(producer_id: int, time_ms: int) -> int:
-    """The 0x1016 sub-entry that watches node `producer_id` with timeout `time_ms` (0 = off)."""
-    if not 0 <= producer_id <= 0xFF or not 0 <= time_ms <= 0xFFFF:
-        raise ValueError("producer id must fit 8 bits and the time 16 bits")
-    return (producer_id << 16) | time_ms
-
-
-def split_consumer_heartbeat_entry(entry: int) -> tuple[int, int]:
-    """(producer node id, time in ms) of a 0x1016 sub-entry."""
-    return (entry >> 16) & 0xFF, entry & 0xFFFF
 
 
 def _split_name(name: str) -> tuple[str, str]:
@@ -697,16 +598,35 @@ def write_eds(path: str | Path, plant: Plant) -> None:
         out.write(file, space_around_delimiters=False)
 
 
+PUBLISHED_EDS = Path(__file__).resolve().parent.parent / "dbc" / EDS_NAME
+"""The published copy of the EDS in a clone (``dbc/`` beside the package); an installed package has none."""
+
+
 def main(argv: list[str] | None = None) -> int:
-    """Command line: ``python -m drive_emulator.object_dictionary --out dbc/servostar-emu.eds``."""
+    """Command line: ``python -m drive_emulator.object_dictionary [--out FILE] [--plant PLANT]``.
+
+    Without ``--out`` (in a clone only: an installed package is not rewritten) it writes the packaged
+    EDS and copies the same bytes to ``dbc/`` (one write, so the two cannot differ even in their times).
+    """
     parser = argparse.ArgumentParser(description="Write the drive's EDS file (CiA 306).")
-    parser.add_argument("--out", default="dbc/servostar-emu.eds", help="EDS file to write")
-    parser.add_argument("--plant", default="plants/montech-belt.toml", help="plant TOML file")
+    parser.add_argument(
+        "--out", help=f"EDS file to write (default: the packaged {EDS_NAME} and its copy in dbc/)"
+    )
+    parser.add_argument(
+        "--plant",
+        default="montech-belt",
+        help="a packaged plant or a plant file (TOML); default montech-belt",
+    )
     args = parser.parse_args(argv)
-    out = Path(args.out)
+    if args.out is None and not PUBLISHED_EDS.parent.is_dir():
+        parser.error("not in a clone (no dbc/ beside the package): name the file to write with --out")
+    out = Path(args.out) if args.out else EDS_FILE
     out.parent.mkdir(parents=True, exist_ok=True)
-    write_eds(out, load_plant(args.plant))
+    write_eds(out, load_plant(plant_file(args.plant)))
     print(f"wrote {out}")
+    if args.out is None:
+        PUBLISHED_EDS.write_bytes(out.read_bytes())
+        print(f"wrote {PUBLISHED_EDS}")
     return 0
 
 

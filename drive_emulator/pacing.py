@@ -20,7 +20,7 @@ from dataclasses import dataclass
 
 import numpy as np
 
-from .timing import TS_V
+from .contract.timing import TS_V
 
 LATENESS_SAMPLES = 1 << 20  # chunks whose lateness is kept (at 1 ms chunks: 17 minutes)
 

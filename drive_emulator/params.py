@@ -12,15 +12,15 @@ import math
 from collections.abc import Iterable, Mapping
 from dataclasses import dataclass
 
-from .current_loop import design_current_loop
-from .excitation import EXCITATION_KINDS
-from .excitation import FIELD_RANGES as EXCITATION_RANGES
-from .filters import FIELD_RANGES as FILTER_RANGES
-from .filters import FILTER_FIELDS, FILTER_TYPES, FilterError, FilterSpec
-from .plant import Plant
-from .timing import CURRENT_LOOP_HZ, VELOCITY_LOOP_HZ
+from .contract.bus import N_FILTER_SLOTS
+from .contract.current_loop import design_current_loop
+from .contract.excitation import EXCITATION_KINDS
+from .contract.excitation import FIELD_RANGES as EXCITATION_RANGES
+from .contract.filters import FIELD_RANGES as FILTER_RANGES
+from .contract.filters import FILTER_FIELDS, FILTER_TYPES, FilterError, FilterSpec
+from .contract.plant import Plant
+from .contract.timing import CURRENT_LOOP_HZ, VELOCITY_LOOP_HZ
 
-N_FILTER_SLOTS = 4
 N_MULTISINE_LIST = 8
 INJECTION_POINTS = ("velocity", "current")
 CHIRP_MODES = ("linear", "log")

@@ -11,8 +11,8 @@ from dataclasses import dataclass
 
 import numpy as np
 
+from .contract.timing import TS_V
 from .kernel import N_REC, RECORDER_CHANNELS
-from .timing import TS_V
 
 
 @dataclass(frozen=True)

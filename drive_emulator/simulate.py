@@ -9,11 +9,11 @@ from dataclasses import dataclass
 
 import numpy as np
 
+from .contract.plant import Plant
+from .contract.timing import TS_V
 from .firmware import DriveStatus, Firmware
 from .pacing import Pacer, PacingStats
-from .plant import Plant
 from .recorder import RecordedSignals
-from .timing import TS_V
 
 Progress = Callable[[float], None]
 """Called with the share done, 0..1."""

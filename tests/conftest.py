@@ -1,34 +1,101 @@
-"""Shared test fixtures: repository paths and a CPU hog per core."""
+"""Shared test fixtures and helpers: repository paths, the plants, one live montech session per run,
+the offline PRBS measurement, a CPU hog per core, and a check after every test that it left no
+python-can virtual channel and no thread behind.
+
+Helpers without a lifetime (paths, :func:`prbs_measurement`) are plain names, imported with
+``from conftest import ...`` (parametrize lists need them at collection time); whatever has a lifetime
+(a session, processes, the leak check) is a fixture. The emulated drive with a host network on one
+virtual channel is :func:`sessions.bench`, a context manager rather than a fixture: tests choose its
+plant, pacing and receive queue and close it mid-test to read the drive afterwards.
+"""
 
 from __future__ import annotations
 
+import dataclasses
 import os
 import subprocess
 import sys
-from collections.abc import Iterator
+import threading
+import time
+from collections.abc import Iterator, Sequence
 from pathlib import Path
 
+import numpy as np
 import pytest
+from can.interfaces import virtual
+
+from drive_emulator.contract.excitation import ExcitationSpec, excited_bins
+from drive_emulator.contract.filters import FilterSpec
+from drive_emulator.contract.plant import Plant, load_plant
+from drive_emulator.contract.timing import TS_V
 
 ROOT = Path(__file__).resolve().parent.parent
 PLANTS = ROOT / "plants"
+KP_MEAS = 0.05
+"""The P-only measuring gain of the offline measurements, A/(rad/s) (the drive's default Kp)."""
 
 # A pure-Python busy loop: one per core keeps every core fully busy for as long as it runs.
 _BUSY_LOOP = "while True:\n    pass\n"
+# How long a thread or channel a test opened may take to go after the test (threads that are stopping:
+# a notifier's reader, a drive's firmware thread finishing its chunk on a loaded machine).
+_LEAK_GRACE_S = 5.0
 
 
-@pytest.fixture
-def root() -> Path:
-    """The repository's root folder."""
-    return ROOT
+def plant_named(stem: str) -> Plant:
+    """The plant of ``plants/<stem>.toml``."""
+    return load_plant(PLANTS / f"{stem}.toml")
 
 
-@pytest.fixture
-def plants() -> Path:
-    """The folder of the plant files (``plants/*.toml``)."""
-    return PLANTS
+@pytest.fixture(scope="session")
+def montech() -> Plant:
+    """The default plant, montech-belt."""
+    return plant_named("montech-belt")
 
 
+# --------------------------------------------------------------------------------------------- leak check
+def _open_buses() -> dict:
+    """Open python-can virtual buses per channel (each bus has one receive queue on its channel)."""
+    return {channel: len(queues) for channel, queues in list(virtual.channels.items())}
+
+
+def _leaks(threads_before: set[threading.Thread], channels_before: dict) -> tuple[list[str], list]:
+    threads = [t.name for t in threading.enumerate() if t not in threads_before and t.is_alive()]
+    opened = [c for c, n in _open_buses().items() if n > channels_before.get(c, 0)]
+    return threads, sorted(opened, key=str)
+
+
+@pytest.fixture(autouse=True)
+def no_leaked_threads_or_virtual_channels() -> Iterator[None]:
+    """After each test: no thread it started still runs and no python-can virtual bus it opened is
+    still open (not shut down), on a new channel or an old one, after a grace period for what is
+    stopping."""
+    threads_before, channels_before = set(threading.enumerate()), _open_buses()
+    yield
+    deadline = time.monotonic() + _LEAK_GRACE_S
+    threads, channels = _leaks(threads_before, channels_before)
+    while (threads or channels) and time.monotonic() < deadline:
+        time.sleep(0.05)
+        threads, channels = _leaks(threads_before, channels_before)
+    assert not threads, f"threads left running: {threads}"
+    assert not channels, f"virtual channels left open: {channels}"
+
+
+# ------------------------------------------------------------------------------ two workers (make test)
+@pytest.hookimpl(tryfirst=True)  # before xdist reads the groups
+def pytest_collection_modifyitems(config: pytest.Config, items: list[pytest.Item]) -> None:
+    """``make test`` runs two workers with ``--dist loadgroup``: a module's tests form one group (its
+    module fixtures are built once), the modules that read the live montech session form one group (it
+    runs once), and a test with CPU hogs is marked ``cpu_hogs``: make runs those alone afterwards, so no
+    hog shares the machine with another test's wall-clock deadline."""
+    sharing = {item.module.__name__ for item in items if "montech_session" in item.fixturenames}
+    for item in items:
+        module = item.module.__name__
+        item.add_marker(pytest.mark.xdist_group("montech_session" if module in sharing else module))
+        if "cpu_hogs" in item.fixturenames:
+            item.add_marker(pytest.mark.cpu_hogs)
+
+
+# ------------------------------------------------------------------------------------------- processes
 @pytest.fixture
 def cpu_hogs() -> Iterator[list[subprocess.Popen]]:
     """One busy-loop process per core (``os.cpu_count()``), killed at teardown whatever the test did."""
@@ -44,12 +111,97 @@ def cpu_hogs() -> Iterator[list[subprocess.Popen]]:
             hog.wait(timeout=10)
 
 
+# ---------------------------------------------------------------------------------------- live session
+@dataclasses.dataclass(frozen=True)
+class LiveSession:
+    """A finished tuning session over the virtual bus."""
+
+    report: dict
+    """What ``TuningSession.run`` returned."""
+    firmware: object
+    """The emulated drive's firmware after the session (``drive_emulator.firmware.Firmware``)."""
+    folder: Path
+    """The report folder: report.json, the plots, ``session.log`` (candump -L) and the rest."""
+
+    @property
+    def log(self) -> Path:
+        return self.folder / "session.log"
+
+
 @pytest.fixture(scope="session")
-def live_session(tmp_path_factory) -> tuple[dict, Path]:
-    """One live tuning session on montech-belt over the virtual bus per test run: its report and its
-    CAN log (``session.log``, candump -L), for the replay tests."""
+def montech_session(tmp_path_factory) -> LiveSession:
+    """One live tuning session on montech-belt with the default options over the virtual bus, per test
+    run: the session tests read its report and outputs, the replay tests its CAN log."""
     from sessions import tune
 
-    tmp = tmp_path_factory.mktemp("live-session")
-    report, _ = tune(PLANTS / "montech-belt.toml", tmp)
-    return report, tmp / "report" / "session.log"
+    tmp = tmp_path_factory.mktemp("montech-session")
+    report, firmware = tune(PLANTS / "montech-belt.toml", tmp)
+    return LiveSession(report, firmware, tmp / "report")
+
+
+# ----------------------------------------------------------------------------------- PRBS measurement
+@dataclasses.dataclass(frozen=True)
+class PrbsMeasurement:
+    """A P(I) loop measured offline with a PRBS at the velocity command, as the tuner measures it: the
+    firmware's run (``drive_emulator.simulate``) and the excitation it injected."""
+
+    plant: Plant
+    spec: ExcitationSpec
+    run: object
+    """``drive_emulator.simulate.SimulationResult``: signals, status, parameters."""
+
+    @property
+    def signals(self):
+        return self.run.signals
+
+    @property
+    def period_ticks(self) -> int:
+        return (1 << self.spec.prbs_bits) - 1
+
+    @property
+    def bins(self) -> np.ndarray:
+        return excited_bins(self.spec)
+
+    def estimate(self, keep: np.ndarray | None = None, tick: np.ndarray | None = None):
+        """The host's estimate (``tuner_host.frf.estimate_loop``, the regenerated PRBS as instrument)
+        of the samples selected by `keep`, at `tick` (the recorded ticks unless given)."""
+        from tuner_host.frf import estimate_loop, regenerate_excitation
+
+        s = self.signals
+        tick = s.tick if tick is None else tick
+        sel = slice(None) if keep is None else keep
+        x = regenerate_excitation(self.spec, tick[sel], int(tick[0]))
+        return estimate_loop(tick[sel], s.e[sel], s.v[sel], x, self.period_ticks, self.bins, int(tick[0]))
+
+
+def prbs_measurement(
+    plant: Plant,
+    kp: float = KP_MEAS,
+    tn: float = 0.0,
+    filters: Sequence[FilterSpec] = (),
+    bits: int = 11,
+    periods: int = 6,
+    amplitude: float = 15.0,
+    seed: int = 1,
+) -> PrbsMeasurement:
+    """Run the offline firmware on `plant` for `periods` PRBS periods (the first is the transient the
+    estimate skips) with gains `kp` (A/(rad/s)), `tn` (s, 0: integral off) and `filters` in the slots."""
+    period = (1 << bits) - 1
+    spec = ExcitationSpec(kind="prbs", amplitude=amplitude, prbs_bits=bits, prbs_divider=1)
+    settings: dict[str, object] = {
+        "excitation.kind": "prbs",
+        "excitation.amplitude": amplitude,
+        "excitation.prbs_bits": bits,
+        "excitation.prbs_divider": 1,
+        # the drive stops the excitation after max_duration_s (default 60 s); the regenerated one would not
+        "excitation.max_duration_s": periods * period * TS_V + 1.0,
+        "velocity_loop.Kp": kp,
+        "velocity_loop.Tn": tn,
+    }
+    for slot, spec_ in enumerate(filters, start=1):
+        settings.update({f"filter{slot}.{k}": v for k, v in dataclasses.asdict(spec_).items()})
+    from drive_emulator.simulate import simulate
+
+    run = simulate(plant, periods * period * TS_V, settings, seed=seed)
+    assert run.status.state == "enabled" and run.status.excitation_end == "none", run.status
+    return PrbsMeasurement(plant, spec, run)

@@ -47,11 +47,14 @@ def bench(plant_or_path, tmp_path: Path, pacing: str | float = "free", host_rx_f
         drive_bus.shutdown()
 
 
-def tune(plant_or_path, tmp_path: Path, **options) -> tuple[dict, Firmware]:
+def tune(plant_or_path, tmp_path: Path, report: bool = True, **options) -> tuple[dict, Firmware]:
+    """A whole session with `options` (``TuneOptions``) on a bench; its report and the drive's firmware.
+    With `report` the session writes its folder ``tmp_path / "report"`` (report.json, the plots, the CAN
+    log); ``report=False`` saves the plotting (about 3 s) where a test reads only the report."""
     with bench(plant_or_path, tmp_path) as (drive, network, client):
-        session = TuningSession(network, client, TuneOptions(**options), report_dir=tmp_path / "report")
-        report = session.run()
-        return report, drive.firmware
+        folder = tmp_path / "report" if report else None
+        report_ = TuningSession(network, client, TuneOptions(**options), report_dir=folder).run()
+        return report_, drive.firmware
 
 
 # ---------------------------------------------------------------------------------------------- processes

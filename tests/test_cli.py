@@ -14,12 +14,12 @@ from pathlib import Path
 import can
 import numpy as np
 import pytest
+from conftest import PLANTS
 
 from drive_emulator.cli import main
-from drive_emulator.excitation import ExcitationSpec, excitation_sequence
+from drive_emulator.contract.excitation import ExcitationSpec, excitation_sequence
 
-ROOT = Path(__file__).resolve().parent.parent
-PLANT = str(ROOT / "plants" / "montech-belt.toml")
+PLANT = str(PLANTS / "montech-belt.toml")
 
 
 def test_simulate_writes_every_channel(tmp_path):
@@ -146,7 +146,7 @@ def test_run_stops_cleanly_on_ctrl_c(tmp_path):
             "--axis",
             f"1:{PLANT}",
             "--axis",
-            f"2:{ROOT / 'plants' / 'rigid-motor.toml'}",
+            f"2:{PLANTS / 'rigid-motor.toml'}",
             "--param-file",
             str(tmp_path / "p.json"),
         ],
@@ -225,7 +225,7 @@ def drive_on_bus(tmp_path: Path):
 
     channel = f"faults-{uuid.uuid4().hex}"
     bus = can.Bus(interface="virtual", channel=channel, receive_own_messages=False)
-    drive = DriveEmulator.from_plant_file(ROOT / "plants" / "rigid-motor.toml", 1, tmp_path / "p.json")
+    drive = DriveEmulator.from_plant_file(PLANTS / "rigid-motor.toml", 1, tmp_path / "p.json")
     drive.start(bus, pacing="free")
     try:
         yield channel, drive

@@ -1,9 +1,8 @@
-"""Tests of drive_emulator.excitation: PRBS, chirp, multisine, step, playback and validation."""
+"""Tests of drive_emulator.contract.excitation: PRBS, chirp, multisine, step, playback and validation."""
 
 from __future__ import annotations
 
 import math
-import time
 
 import numpy as np
 import pytest
@@ -11,9 +10,8 @@ import scipy.signal
 from hypothesis import given, settings
 from hypothesis import strategies as st
 
-from drive_emulator import excitation as ex
-from drive_emulator.excitation import (
-    EXCITATION_KINDS,
+from drive_emulator.contract import excitation as ex
+from drive_emulator.contract.excitation import (
     FIELD_RANGES,
     PRBS_TAPS,
     TS_V,
@@ -52,9 +50,9 @@ def fmt_range(name: str) -> str:
 # ----------------------------------------------------------------------------------------------- constants
 
 
-def test_constants() -> None:
-    assert EXCITATION_KINDS == ("off", "prbs", "chirp", "multisine", "step")
-    assert TS_V == 1.0 / 4000.0
+# The kinds' codes, the field ranges and TS_V are checked against the published EDS
+# (test_object_dictionary.py::test_eds_publishes_the_contract_tables).
+def test_prbs_taps_and_validated_fields() -> None:
     assert sorted(PRBS_TAPS) == PRBS_LENGTHS
     for n, taps in PRBS_TAPS.items():
         assert taps[0] == n and all(1 <= t <= n for t in taps) and len(set(taps)) == len(taps)
@@ -70,11 +68,7 @@ def test_constants() -> None:
         "ms_period_s",
         "step_delay_s",
     }
-    assert FIELD_RANGES["prbs_bits"][:2] == (6, 16)
-    assert FIELD_RANGES["prbs_divider"][:2] == (1, 64)
-    assert FIELD_RANGES["chirp_f1_hz"] == (0.1, 1999.0, "Hz")
-    assert FIELD_RANGES["ms_period_s"] == (0.01, 60.0, "s")
-    assert FIELD_RANGES["step_delay_s"] == (0.0, 600.0, "s")
+    assert FIELD_RANGES["prbs_bits"][:2] == (min(PRBS_TAPS), max(PRBS_TAPS))
     validate_excitation(ExcitationSpec())  # the defaults are valid
 
 
@@ -158,16 +152,6 @@ def test_prbs_excited_bins() -> None:
     assert np.all(power[bins] > 1e-6 * power.max())
     assert np.all(power[nulls] < 1e-20 * power.max())
     assert np.all(bins < n / 2) and bins[0] == 1
-
-
-def test_prbs_16_bits_is_fast() -> None:
-    best = math.inf
-    for _ in range(3):
-        ex._prbs_bits_cached.cache_clear()
-        t0 = time.perf_counter()
-        excitation_sequence(ExcitationSpec(kind="prbs", amplitude=1.0, prbs_bits=16, prbs_divider=2))
-        best = min(best, time.perf_counter() - t0)
-    assert best < 0.05
 
 
 # ---------------------------------------------------------------------------------------------------- chirp

@@ -1,4 +1,4 @@
-"""Tests of drive_emulator.filters against drive-model.md ("Current setpoint filters") and scipy."""
+"""Tests of drive_emulator.contract.filters against drive-model.md ("Current setpoint filters") and scipy."""
 
 from __future__ import annotations
 
@@ -10,7 +10,7 @@ import scipy.signal
 from hypothesis import HealthCheck, given, settings
 from hypothesis import strategies as st
 
-from drive_emulator.filters import (
+from drive_emulator.contract.filters import (
     FIELD_RANGES,
     FIELDS_USED,
     FILTER_FIELDS,
@@ -147,13 +147,10 @@ def rounding_bound(spec: FilterSpec, f: np.ndarray | float, h: np.ndarray | comp
 # --------------------------------------------------------------------------- data tables
 
 
+# The types' codes, the fields' order, ranges and units are checked against the published EDS
+# (test_object_dictionary.py::test_eds_publishes_the_contract_tables).
 def test_tables_match_contract() -> None:
-    assert FILTER_TYPES == ("off", "lag1", "lag2", "notch", "lowpass1", "lowpass2")
-    assert FILTER_FIELDS == ("fZ", "fP", "DZ", "DP", "fN", "Dz", "Dp")
     assert set(FIELD_RANGES) == set(FILTER_FIELDS)
-    assert FIELD_RANGES["fZ"] == (1.0, 1800.0, "Hz")
-    assert FIELD_RANGES["Dz"] == (0.0, 5.0, "1")
-    assert FIELD_RANGES["Dp"] == (0.01, 5.0, "1")
     assert FIELDS_USED == {
         "off": (),
         "lag1": ("fZ", "fP"),

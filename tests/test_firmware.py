@@ -13,9 +13,11 @@ from typing import Any
 import numpy as np
 import pytest
 
-from drive_emulator import kernel
-from drive_emulator.excitation import ExcitationSpec, excitation_sequence
-from drive_emulator.filters import FILTER_FIELDS, FilterSpec, discrete_coefficients, filter_signal
+from drive_emulator.contract import bus
+from drive_emulator.contract.excitation import ExcitationSpec, excitation_sequence
+from drive_emulator.contract.filters import FILTER_FIELDS, FilterSpec, discrete_coefficients, filter_signal
+from drive_emulator.contract.plant import Plant, plant_from_dict
+from drive_emulator.contract.timing import TS_I, TS_V
 from drive_emulator.firmware import CommandError, DriveStatus, ExcitationRefused, Firmware
 from drive_emulator.params import (
     DeviceStateError,
@@ -25,9 +27,7 @@ from drive_emulator.params import (
     ReadOnlyParameterError,
     UnknownParameterError,
 )
-from drive_emulator.plant import Plant, plant_from_dict
 from drive_emulator.recorder import Recorder
-from drive_emulator.timing import TS_I, TS_V
 
 # Motor data of plants/rigid-motor.toml (the Montech belt drive's motor).
 KT = 0.9  # Nm/A
@@ -509,20 +509,18 @@ def test_bad_plant_state_faults_and_restarts_finite() -> None:
     assert fw.status().velocity == pytest.approx(10.0, abs=1.0)  # the loop works again
 
 
-def test_set_plant_state_with_nan_position_is_all_or_nothing() -> None:
+def test_set_plant_state_with_nan_position_is_taken_whole_and_faults_on_the_next_tick() -> None:
+    # set_plant_state takes a non-finite state as it is (a plant that blew up is what the fault is
+    # for); the loop latches bad_plant_state on its next tick and restarts the plant at rest.
     fw = Firmware(make_plant(), 1024)
-    before = fw.plant_state()
-    x = before.copy()
-    x[1] = math.nan
-    try:
-        fw.set_plant_state(x)
-    except ValueError:
-        # refused: then nothing may have changed
-        np.testing.assert_array_equal(fw.plant_state(), before)
-    else:
-        # accepted: then the loop must latch the fault on the next tick
-        fw.run(1)
-        assert fw.status().faults == ("bad_plant_state",)
+    x = fw.plant_state()
+    x[1], x[0] = math.nan, 0.25
+    fw.set_plant_state(x)
+    np.testing.assert_array_equal(fw.plant_state(), x)  # every entry, the NaN too
+    assert fw.status().faults == ()
+    fw.run(1)
+    assert fw.status().state == "fault" and fw.status().faults == ("bad_plant_state",)
+    np.testing.assert_array_equal(fw.plant_state(), np.zeros_like(x))
 
 
 def test_raise_fault_host_heartbeat() -> None:
@@ -533,7 +531,7 @@ def test_raise_fault_host_heartbeat() -> None:
     fw.enable()
     fw.run(40)
     assert fw.plant_state()[0] != 0.0
-    fw.raise_fault(kernel.FAULT_HOST_HEARTBEAT)
+    fw.raise_fault(bus.FAULT_HOST_HEARTBEAT)
     st = fw.status()
     assert st.state == "fault" and st.faults == ("host_heartbeat_lost",)
     assert fw.plant_state()[0] == 0.0

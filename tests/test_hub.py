@@ -17,6 +17,9 @@ from pathlib import Path
 
 from sessions import ENV, hub_and_drive
 
+from tuner_host.logfile import read_log
+from tuner_host.replay import Frames, replay_frames
+
 
 def servo_tune(url: str, report: Path) -> subprocess.CompletedProcess:
     command = ["-m", "tuner_host", "tune", "--interface", "remote", "--channel", url]
@@ -30,15 +33,22 @@ def servo_tune(url: str, report: Path) -> subprocess.CompletedProcess:
 
 
 def test_two_tunes_in_a_row_over_the_hub_then_ctrl_c(tmp_path: Path) -> None:
-    """Two `servo-tune tune` runs in a row against one `drive-emulator run --interface remote` (each NMT
-    start used to break the hub's cyclic heartbeat): both tune, rc 0; then SIGINT ends the emulator
-    with rc 0 and no traceback."""
+    """`make hub`, `drive-emulator run --interface remote` and two `servo-tune tune` runs in a row, as
+    processes over python-can-remote on 127.0.0.1 (the cross-process bus for machines without vcan;
+    each NMT start used to break the hub's cyclic heartbeat): both tune within the target, rc 0, and
+    each tuner's log replays offline to its result; then SIGINT ends the emulator with rc 0 and no
+    traceback."""
     processes: list[subprocess.Popen] = []
     with hub_and_drive(tmp_path, processes=processes) as url:
         for run in (1, 2):
             tuner = servo_tune(url, tmp_path / f"report{run}")
             assert tuner.returncode == 0, f"run {run}: {tuner.stderr}"
-            assert json.loads(tuner.stdout)["outcome"] == "tuned", f"run {run}"
+            report = json.loads(tuner.stdout)
+            assert report["outcome"] == "tuned", f"run {run}"
+            assert abs(report["verified"]["peaking_db"] - 1.0) <= 0.5, f"run {run}"
+            log = read_log(tmp_path / f"report{run}" / "session.log")
+            (replayed,) = replay_frames(Frames.from_log(log), 1, 1.0)
+            assert replayed["result"] == report["result"], f"run {run}"
         drive = processes[1]
         drive.send_signal(signal.SIGINT)
         returncode = drive.wait(20)

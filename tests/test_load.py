@@ -16,14 +16,18 @@ import pytest
 from conftest import PLANTS
 from sessions import bench
 
+from drive_emulator.contract import bus
+from tuner_host.client import DriveClient
 from tuner_host.session import TuneOptions, TuningSession
 
-STREAM = 0x2120
-STREAM_FRAMES_LOST = 5  # 0x2120 sub 5: frames the drive gave up (the bus took none for about 1 s)
-STREAM_SEND_WAITS = 7  # 0x2120 sub 7: frames that found the transmit queue full and waited
 # the host's receive queue, frames: with 8 the drive of today's code (1 ms send timeout) dropped about
 # 160 of 36,000 stream frames per session on 2 busy cores, with 64 none
 HOST_RX_FRAMES = 8
+
+
+def _read(client: DriveClient, address: bus.ObjectAddress) -> int:
+    """A stream counter by SDO (the tuner reads none of them: DriveClient has no method for it)."""
+    return int(client.node.sdo.get_variable(address.index, address.subindex).raw)
 
 
 @pytest.mark.parametrize("pacing", ["realtime", "free"])
@@ -34,8 +38,8 @@ def test_session_with_a_cpu_hog_per_core_tunes_with_no_sample_lost(
     with drive_bench as (drive, network, client):
         session = TuningSession(network, client, TuneOptions(), report_dir=tmp_path / "report")
         report = session.run()
-        frames_lost = int(client.node.sdo[STREAM][STREAM_FRAMES_LOST].raw)
-        send_waits = int(client.node.sdo[STREAM][STREAM_SEND_WAITS].raw)
+        frames_lost = _read(client, bus.STREAM_FRAMES_LOST)  # given up: the bus took none for about 1 s
+        send_waits = _read(client, bus.STREAM_SEND_WAITS)  # found the transmit queue full and waited
         recorder_overflow = drive.node.recorder_overflow
     assert all(hog.poll() is None for hog in cpu_hogs), "a CPU hog ended before the session did"
     assert report["outcome"] == "tuned", report["messages"]

@@ -535,17 +535,36 @@ def test_random_frames_round_trip(seed):
     assert_frames(log, frames)
 
 
-def test_parse_rate():
-    frames = random_frames(200_000, seed=2)
-    lines = [l_line(f) + "\n" for f in frames]
-    elapsed = []
-    for _ in range(3):  # the first run pays for fresh memory from the OS: report the best
-        t0 = time.perf_counter()
-        log = parse_candump_lines(lines)
-        elapsed.append(time.perf_counter() - t0)
-    print(f"candump -L: {len(lines) / min(elapsed):,.0f} lines/s (first run {len(lines) / elapsed[0]:,.0f})")
-    assert len(log) == len(frames) and not log.problems
-    assert log.arbitration_id[-1] == frames[-1].can_id
+@pytest.mark.parametrize("block_lines", [1, 7, 10])
+def test_lines_parsed_block_by_block_as_in_one_block(monkeypatch, block_lines: int) -> None:
+    """parse_candump_lines joins `_BLOCK_LINES` items to a block (65,536 in use): cut into blocks of 1,
+    7 or 10, 50 lines with a broken one and an unterminated last one give the frames, problems and line
+    numbers of one block, whether the items end with "\\n" (file iteration), none does
+    (str.splitlines()) or some do. With 1 and 7 the cut last line is alone in its block."""
+    import tuner_host.logfile as logfile
+
+    frames = random_frames(49, seed=5)
+    terminated = [l_line(f) + "\n" for f in frames]
+    terminated.insert(20, f"({T0:.6f}) vcan0 123#XYZ\n")  # line 21
+    terminated[-1] = terminated[-1].rstrip("\n")  # a write cut short: its frame is skipped
+    bare = [x.rstrip("\n") for x in terminated]  # no terminators at all: nothing shows a cut write
+    mixed = [x if k % 3 == 0 else x.rstrip("\n") for k, x in enumerate(terminated)]
+    frame_lines = [*range(1, 21), *range(22, 51)]
+    cut = [(21, "bad"), (50, "truncated")]
+    cases = {"terminated": (terminated, 48, cut), "mixed": (mixed, 48, cut), "bare": (bare, 49, cut[:1])}
+    one_block = {name: parse_candump_lines(lines) for name, (lines, _, _) in cases.items()}
+    monkeypatch.setattr(logfile, "_BLOCK_LINES", block_lines)
+    for name, (lines, n_frames, problems) in cases.items():
+        log, whole = parse_candump_lines(lines), one_block[name]
+        assert_frames(log, frames[:n_frames])
+        assert log.line.tolist() == frame_lines[:n_frames], name
+        assert [(p.line, p.reason.split(" ")[0]) for p in log.problems] == problems, name
+        assert log.unterminated_last_line is (n_frames < 49), name
+        assert [(p.line, p.reason, p.text) for p in log.problems] == [
+            (p.line, p.reason, p.text) for p in whole.problems
+        ], name
+        for field in ("line", "timestamp", "arbitration_id", "data"):
+            np.testing.assert_array_equal(getattr(log, field), getattr(whole, field), err_msg=name)
 
 
 def _concatenated(chunks: list) -> dict[str, np.ndarray]:

@@ -3,59 +3,34 @@
 from __future__ import annotations
 
 import dataclasses
-from pathlib import Path
 
 import numpy as np
 import pytest
 import scipy.signal
+from conftest import PLANTS, prbs_measurement
 
-from drive_emulator import model
-from drive_emulator.excitation import ExcitationSpec, excitation_sequence, excited_bins
-from drive_emulator.filters import FilterSpec
-from drive_emulator.plant import load_plant
-from drive_emulator.response import step_metrics
+from drive_emulator.contract import model
+from drive_emulator.contract.excitation import ExcitationSpec, excitation_sequence
+from drive_emulator.contract.filters import FilterSpec
+from drive_emulator.contract.plant import load_plant
+from drive_emulator.contract.timing import TS_V
 from drive_emulator.simulate import simulate
-from drive_emulator.timing import TS_V
-from tuner_host.frf import estimate_loop
-
-PLANTS = Path(__file__).resolve().parent.parent / "plants"
+from tuner_host.metrics import loop_metrics, step_metrics
 
 
-@pytest.fixture(scope="module")
-def montech():
-    return load_plant(PLANTS / "montech-belt.toml")
-
-
-def _prbs_measurement(plant, kp, filters=(), bits=11, periods=6, amplitude=20.0):
-    settings = {
-        "velocity_loop.Kp": kp,
-        "velocity_loop.Tn": 0.0,
-        "excitation.kind": "prbs",
-        "excitation.prbs_bits": bits,
-        "excitation.amplitude": amplitude,
-    }
-    for slot, spec in enumerate(filters, start=1):
-        settings[f"filter{slot}.type"] = spec.type
-        settings.update(
-            {f"filter{slot}.{f}": getattr(spec, f) for f in ("fZ", "fP", "DZ", "DP", "fN", "Dz", "Dp")}
-        )
-    period = (1 << bits) - 1
-    run = simulate(plant, (periods + 1) * period * TS_V, settings)
-    assert run.status.state == "enabled" and run.status.excitation_end == "none"
-    bins = excited_bins(ExcitationSpec(kind="prbs", amplitude=amplitude, prbs_bits=bits), TS_V)
-    f_hz = bins / (period * TS_V)
-    keep = f_hz < 1000.0
-    sig = run.signals
-    # the host's estimator (the excitation as instrument), on the firmware's recorded signals
-    measured = estimate_loop(sig.tick, sig.e, sig.v, sig.excitation, period, bins[keep], start_tick=0).L
-    return f_hz[keep], measured, run
+def _prbs_measurement(plant, kp, filters=(), amplitude=20.0):
+    """The P-only loop measured with an 11-bit PRBS, 6 periods after the transient: frequencies below
+    1 kHz, the host's estimate of L there."""
+    m = prbs_measurement(plant, kp, filters=filters, periods=7, amplitude=amplitude).estimate()
+    below = m.freq_hz < 1000.0
+    return m.freq_hz[below], m.L[below]
 
 
 def test_measured_open_loop_matches_analytic_model(montech):
     """A PRBS run of the firmware (quantised encoder, 16 kHz current loop, exact plant) measures the
     analytic L = C F G below 1 kHz within 0.5 dB and 5 degrees."""
     kp = 0.05
-    f_hz, measured, _ = _prbs_measurement(montech, kp)
+    f_hz, measured = _prbs_measurement(montech, kp)
     analytic = model.open_loop_response(montech, kp, 0.0, [], f_hz)
     ratio = measured / analytic
     assert np.abs(20 * np.log10(np.abs(ratio))).max() < 0.5
@@ -71,7 +46,7 @@ def test_model_is_exact_with_a_fine_encoder(montech):
     """With quantisation made negligible, measurement and model agree to rounding level: the lifted
     model reproduces the time-stepped firmware's linear dynamics, including every delay."""
     fine = dataclasses.replace(montech, drive=dataclasses.replace(montech.drive, encoder_counts=1 << 40))
-    f_hz, measured, _ = _prbs_measurement(fine, 0.05, amplitude=2.0)
+    f_hz, measured = _prbs_measurement(fine, 0.05, amplitude=2.0)
     ratio = measured / model.open_loop_response(fine, 0.05, 0.0, [], f_hz)
     assert np.abs(20 * np.log10(np.abs(ratio))).max() < 0.01
     assert np.abs(np.degrees(np.angle(ratio))).max() < 0.05
@@ -86,7 +61,7 @@ def test_filter_chain_in_the_loop_matches_filter_design(montech):
         FilterSpec(type="lag1", fZ=300.0, fP=200.0),
     )
     fine = dataclasses.replace(montech, drive=dataclasses.replace(montech.drive, encoder_counts=1 << 40))
-    f_hz, measured, _ = _prbs_measurement(fine, 0.05, filters=filters, amplitude=2.0)
+    f_hz, measured = _prbs_measurement(fine, 0.05, filters=filters, amplitude=2.0)
     ratio = measured / model.open_loop_response(fine, 0.05, 0.0, filters, f_hz)
     assert np.abs(20 * np.log10(np.abs(ratio))).max() < 0.01
     assert np.abs(np.degrees(np.angle(ratio))).max() < 0.05
@@ -132,7 +107,7 @@ def test_loop_metrics_against_brute_force():
     f = np.geomspace(1, 2000, 20000)
     w = 2 * np.pi * f
     open_loop = k / (1j * w) * np.exp(-1j * w * delay)
-    metrics = model.loop_metrics(f, open_loop)
+    metrics = loop_metrics(f, open_loop)
     # crossover where k/w = 1, phase margin 90 - w delay
     assert metrics.crossover_hz == pytest.approx(100.0, rel=1e-4)
     assert metrics.phase_margin_deg == pytest.approx(90.0 - np.degrees(k * delay), rel=1e-3)

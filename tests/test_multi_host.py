@@ -19,14 +19,14 @@ from pathlib import Path
 import can
 import canopen
 import pytest
+from conftest import PLANTS
 from sessions import ENV, hub_and_drive
 
+from drive_emulator.contract import bus
 from drive_emulator.emulator import DriveEmulator
 from tuner_host.client import DriveClient, wait_until
 from tuner_host.session import TuneOptions, TuningError, TuningSession
 
-ROOT = Path(__file__).resolve().parent.parent
-PLANTS = ROOT / "plants"
 WATCHDOG_S = TuneOptions().watchdog_ms / 1000
 RESTORE_MARGIN_S = 2.5  # a loaded 2-core machine: the drive checks its watchdog between chunks
 
@@ -227,7 +227,6 @@ def test_a_second_tuner_on_a_drive_in_session_is_refused_untouched(tmp_path, fir
     """Tuner 1 measures node 1; tuner 2 on node 1 fails at once naming tuner 1's host id and sends
     nothing but SDO reads; tuner 1 then ends tuned with its result in the drive, or (a fault) rolls
     back to exactly the original values."""
-    from drive_emulator import kernel
 
     with drives_on_one_bus(tmp_path, {1: "montech-belt"}) as (channel, drives):
         firmware = drives[1].firmware
@@ -243,7 +242,7 @@ def test_a_second_tuner_on_a_drive_in_session_is_refused_untouched(tmp_path, fir
             client_2.close()
             assert tuner_1.is_alive() and firmware.exciting  # undisturbed
             if first_ends == "rolled_back":
-                firmware.raise_fault(kernel.FAULT_OVERSPEED)
+                firmware.raise_fault(bus.FAULT_OVERSPEED)
             tuner_1.join(180)
     host_1 = tuner_1.client.host_node_id
     assert f"node 1 is in a commissioning session of host 0x{host_1:02X}; nothing was changed" in str(

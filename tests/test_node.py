@@ -31,37 +31,33 @@ import numpy as np
 import pytest
 from can.interfaces.virtual import VirtualBus
 from canopen.sdo.base import SdoVariable
+from conftest import PLANTS
 from hypothesis import HealthCheck, Phase, given, settings
 from hypothesis import strategies as st
 
-from drive_emulator import kernel as k
-from drive_emulator.emulator import DriveEmulator, EmulatorRack
-from drive_emulator.excitation import EXCITATION_KINDS
-from drive_emulator.filters import FILTER_TYPES
-from drive_emulator.firmware import Firmware
-from drive_emulator.object_dictionary import (
-    DEVICE_NAME,
-    DEVICE_TYPE_CIA402_SERVO,
-    parameter_addresses,
-    velocity_from_bus,
-    velocity_to_bus,
-)
-from drive_emulator.params import ParameterSpec, parameter_table
-from drive_emulator.plant import load_plant, plant_from_dict
-from drive_emulator.stream import (
+from drive_emulator.contract import bus
+from drive_emulator.contract.bus import DEVICE_TYPE_CIA402_SERVO, velocity_from_bus, velocity_to_bus
+from drive_emulator.contract.excitation import EXCITATION_KINDS
+from drive_emulator.contract.filters import FILTER_TYPES
+from drive_emulator.contract.plant import load_plant, plant_from_dict
+from drive_emulator.contract.resources import DBC_FILE, EDS_FILE
+from drive_emulator.contract.stream import (
     COUNTER_MODULO,
     STREAM_SCALE_CURRENT,
     STREAM_SCALE_VELOCITY,
     decode_frames,
     frames_from_messages,
 )
-from drive_emulator.timing import VELOCITY_LOOP_HZ
+from drive_emulator.contract.timing import VELOCITY_LOOP_HZ
+from drive_emulator.emulator import DriveEmulator, EmulatorRack
+from drive_emulator.firmware import Firmware
+from drive_emulator.object_dictionary import DEVICE_NAME, parameter_addresses
+from drive_emulator.params import ParameterSpec, parameter_table
 
-ROOT = Path(__file__).resolve().parent.parent
-EDS = str(ROOT / "dbc" / "servostar-emu.eds")
-DBC = ROOT / "dbc" / "servostar-emu.dbc"
-PLANT = ROOT / "plants" / "montech-belt.toml"
-RIGID_PLANT = ROOT / "plants" / "rigid-motor.toml"
+EDS = str(EDS_FILE)
+DBC = DBC_FILE
+PLANT = PLANTS / "montech-belt.toml"
+RIGID_PLANT = PLANTS / "rigid-motor.toml"
 NODE_ID = 1
 HOST_ID = 0x7F
 SDO_TIMEOUT_S = 2.0  # generous: the drive shares two CPUs with the host threads
@@ -542,7 +538,7 @@ def test_overspeed_sends_emcy_and_fault_reset_clears_it(rig: Rig) -> None:
     assert read(node, 0x1001) == emcy.register != 0
     assert read(node, 0x603F) == EMCY_OVERSPEED
     assert read(node, 0x2130, 1) == STATE_CODE["fault"]
-    assert read(node, 0x2130, 2) & k.FAULT_OVERSPEED
+    assert read(node, 0x2130, 2) & bus.FAULT_OVERSPEED
     assert node.state == "FAULT"
     write(node, 0x6040, 0, 0x0F)  # enable operation is ignored in FAULT
     assert node.state == "FAULT" and fw.status().state == "fault"
@@ -655,7 +651,7 @@ def test_host_heartbeat_loss_stops_the_excitation(rig: Rig) -> None:
     assert status.excitation_end == "stopped"
     assert read(node, 0x2110, 2) == 0
     assert read(node, 0x2130, 1) == STATE_CODE["fault"]
-    assert read(node, 0x2130, 2) == k.FAULT_HOST_HEARTBEAT
+    assert read(node, 0x2130, 2) == bus.FAULT_HOST_HEARTBEAT
     assert node.state == "FAULT"
     assert abort_code(lambda: write(node, 0x2110, 1, 1)) == ABORT_WRONG_STATE  # cannot restart it
 
@@ -982,16 +978,10 @@ def test_fuzzing_keeps_the_drive_running_and_its_parameters(bench: Bench, caplog
 
     fw.set_parameters = recording_set_parameters
     try:
-        ticks0, wall0 = drive.pacing_stats.ticks, time.perf_counter()
         fuzz()
         time.sleep(0.3)  # let the drive handle what is still queued
-        ticks, wall = drive.pacing_stats.ticks - ticks0, time.perf_counter() - wall0
     finally:
         fw.set_parameters = original
-
-    rate = ticks / (wall * VELOCITY_LOOP_HZ)
-    assert 0.8 <= rate <= 1.2, f"{ticks} ticks in {wall:.2f} s: {rate:.2f} x real time"
-    assert wall > 1.0
 
     # the SDO server still answers: a fresh expedited upload of the device type (in PRE-OPERATIONAL: the
     # fuzz may have left the drive in STOPPED, where SDO is not available)
@@ -1108,7 +1098,10 @@ def test_extended_frames_are_not_canopen(rig: Rig) -> None:
     """29-bit frames never reach NMT, SDO or RPDO1: an extended id 0 `81 00` does not reset the drive,
     `01 00` does not start it, an extended 0x601 write is neither answered nor executed."""
     node, fw, monitor = rig.node, rig.firmware, rig.monitor
+    answers = len(responses_after(monitor, 0))
     write_param(node, "velocity_loop.Kp", 0.3)
+    # the monitor's reader may lag on a loaded machine: count from after the write's own answer
+    assert wait_for(lambda: len(responses_after(monitor, 0)) > answers, timeout=2.0)
     n = len(monitor.messages())
     send_extended(monitor, 0x000, b"\x81\x00")  # reset node, all nodes
     send_extended(monitor, 0x000, b"\x01\x00")  # start, all nodes

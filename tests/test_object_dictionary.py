@@ -15,34 +15,43 @@ import canopen
 import pytest
 from canopen.objectdictionary import ODArray, ODRecord, ODVariable
 from canopen.objectdictionary import datatypes as dt
+from conftest import PLANTS
 from hypothesis import given
 from hypothesis import strategies as st
 
+from drive_emulator.contract.bus import (
+    N_FILTER_SLOTS,
+    VELOCITY_UNIT_RAD_S,
+    consumer_heartbeat_entry,
+    split_consumer_heartbeat_entry,
+    velocity_from_bus,
+    velocity_to_bus,
+)
+from drive_emulator.contract.excitation import EXCITATION_KINDS
+from drive_emulator.contract.excitation import FIELD_RANGES as EXCITATION_RANGES
+from drive_emulator.contract.filters import FIELD_RANGES as FILTER_RANGES
+from drive_emulator.contract.filters import FILTER_FIELDS, FILTER_TYPES
+from drive_emulator.contract.plant import Plant, load_plant
+from drive_emulator.contract.resources import EDS_FILE
+from drive_emulator.contract.timing import STEPS_PER_TICK, TS_I, TS_V
 from drive_emulator.object_dictionary import (
     GROUP_INDEX,
-    VELOCITY_UNIT_RAD_S,
     build_object_dictionary,
-    consumer_heartbeat_entry,
     decode_value,
     encode_value,
     main,
     parameter_addresses,
-    split_consumer_heartbeat_entry,
-    velocity_from_bus,
-    velocity_to_bus,
     write_eds,
 )
 from drive_emulator.params import ParameterError, ParameterSpec, parameter_table
-from drive_emulator.plant import Plant, load_plant
 
-ROOT = Path(__file__).resolve().parent.parent
-EDS_PATH = ROOT / "dbc" / "servostar-emu.eds"
+EDS_PATH = EDS_FILE  # the packaged copy; tests/test_packaging.py checks dbc/ equals it
 EXPECTED_TYPE = {float: dt.REAL32, int: dt.INTEGER32, str: dt.UNSIGNED8}
 
 
 @pytest.fixture(scope="module")
 def plant() -> Plant:
-    return load_plant(ROOT / "plants" / "montech-belt.toml")
+    return load_plant(PLANTS / "montech-belt.toml")
 
 
 @pytest.fixture(scope="module")
@@ -336,9 +345,9 @@ def _signature(var: ODVariable) -> tuple:
 def test_committed_eds_is_in_sync(plant, tmp_path):
     fresh = tmp_path / "servostar-emu.eds"
     write_eds(fresh, plant)
-    assert EDS_PATH.exists(), "run: python -m drive_emulator.object_dictionary --out dbc/servostar-emu.eds"
+    assert EDS_PATH.exists(), "run: python -m drive_emulator.object_dictionary"
     committed_od, fresh_od = canopen.import_od(str(EDS_PATH)), canopen.import_od(str(fresh))
-    assert list(committed_od) == list(fresh_od), "object sets differ: regenerate dbc/servostar-emu.eds"
+    assert list(committed_od) == list(fresh_od), "object sets differ: regenerate the EDS"
     for index in fresh_od:
         assert type(committed_od[index]) is type(fresh_od[index]), hex(index)
         assert committed_od[index].name == fresh_od[index].name, hex(index)
@@ -361,6 +370,43 @@ def test_eds_imports_as_built(od):
     for key, var in built.items():
         assert _signature(read[key]) == _signature(var), f"0x{key[0]:04X} sub{key[1]}"
         assert read[key].pdo_mappable == var.pdo_mappable
+
+
+def _limits(sections: dict[str, dict[str, str]], var: ODVariable) -> tuple[float, float]:
+    """LowLimit and HighLimit of `var` as the EDS writes them (canopen reads them for integers only)."""
+    section = sections[f"{var.index:04X}sub{var.subindex:X}"]
+    number = (lambda text: int(text, 0)) if var.data_type in dt.INTEGER_TYPES else float
+    return number(section["LowLimit"]), number(section["HighLimit"])
+
+
+def _codes(var: ODVariable) -> tuple[str, ...]:
+    """The names of an enumerated entry's codes 0, 1, 2, ... from its description ("...: 0=off, 1=lag1")."""
+    pairs = [item.split("=") for item in var.description.rsplit(": ", 1)[1].split(", ")]
+    assert [code for code, _ in pairs] == [str(k) for k in range(len(pairs))], var.description
+    return tuple(name for _, name in pairs)
+
+
+def test_eds_publishes_the_contract_tables():
+    # What a host reads from the published EDS (or a real drive's) is what the contract computes with:
+    # the codes of the filter types and excitation kinds, the filter fields in subindex order, every
+    # field's range and unit, and the loop rates behind TS_V and TS_I.
+    od = canopen.import_od(str(EDS_PATH))
+    sections = _eds_sections(EDS_PATH)
+    for slot in range(1, N_FILTER_SLOTS + 1):
+        record = od[f"filter{slot}"]
+        assert _codes(record["type"]) == FILTER_TYPES
+        assert tuple(var.name for var in record.values() if var.subindex >= 2) == FILTER_FIELDS
+        for field in FILTER_FIELDS:
+            var = record[field]
+            assert (*_limits(sections, var), var.unit) == FILTER_RANGES[field], (slot, field)
+    excitation = od["excitation"]
+    assert _codes(excitation["kind"]) == EXCITATION_KINDS
+    for field, expected in EXCITATION_RANGES.items():
+        var = excitation[field]
+        assert (*_limits(sections, var), var.unit) == expected, field
+    assert od["velocity_loop"]["rate_hz"].default * TS_V == 1.0
+    assert od["current_loop"]["rate_hz"].default * TS_I == 1.0
+    assert STEPS_PER_TICK * TS_I == TS_V
 
 
 def test_eds_device_info():
@@ -386,6 +432,6 @@ def test_remote_node_resolves_objects():
 
 def test_main_writes_eds(tmp_path, capsys):
     out = tmp_path / "sub" / "drive.eds"
-    assert main(["--out", str(out), "--plant", str(ROOT / "plants" / "montech-belt.toml")]) == 0
+    assert main(["--out", str(out), "--plant", str(PLANTS / "montech-belt.toml")]) == 0
     assert out.exists()
     assert list(canopen.import_od(str(out))) == list(canopen.import_od(str(EDS_PATH)))

@@ -1,4 +1,4 @@
-"""Tests for drive_emulator.plant: plant files, validation, the linear model and eqs. 1-9."""
+"""Tests for drive_emulator.contract.plant: plant files, validation, the linear model and eqs. 1-9."""
 
 from __future__ import annotations
 
@@ -14,13 +14,11 @@ import numpy as np
 import pytest
 import scipy.linalg
 import scipy.signal
+from conftest import PLANTS
 from hypothesis import given, settings
 from hypothesis import strategies as st
 
-from drive_emulator.firmware import Firmware
-from drive_emulator.object_dictionary import build_object_dictionary, encode_value
-from drive_emulator.params import parameter_table
-from drive_emulator.plant import (
+from drive_emulator.contract.plant import (
     FIELD_RANGES,
     DriveHardware,
     Load,
@@ -33,8 +31,10 @@ from drive_emulator.plant import (
     plant_from_dict,
     two_mass_parameters,
 )
+from drive_emulator.firmware import Firmware
+from drive_emulator.object_dictionary import build_object_dictionary, encode_value
+from drive_emulator.params import parameter_table
 
-PLANTS_DIR = Path(__file__).resolve().parent.parent / "plants"
 SHIPPED = (
     "montech-belt",
     "rigid-motor",
@@ -209,7 +209,7 @@ def check_two_mass_against_model(plant: Plant) -> None:
 
 @pytest.mark.parametrize("stem", TWO_MASS)
 def test_eqs_1_to_9_match_linear_model_for_shipped_plants(stem: str) -> None:
-    check_two_mass_against_model(load_plant(PLANTS_DIR / f"{stem}.toml"))
+    check_two_mass_against_model(load_plant(PLANTS / f"{stem}.toml"))
 
 
 def _stated(path: Path, name: str) -> float:
@@ -225,7 +225,7 @@ def _stated(path: Path, name: str) -> float:
 @pytest.mark.parametrize("stem", TWO_MASS)
 def test_plant_file_header_states_its_resonances(stem: str) -> None:
     # What each file says it models must be what the linear model computes (eqs. 1-2, 8-9).
-    path = PLANTS_DIR / f"{stem}.toml"
+    path = PLANTS / f"{stem}.toml"
     plant = load_plant(path)
     ld = plant.loads[0]
     ref = two_mass_parameters(plant.motor.J, ld.J, ld.c, ld.d)
@@ -237,7 +237,7 @@ def test_plant_file_header_states_its_resonances(stem: str) -> None:
 
 def test_new_plants_cover_the_suite() -> None:
     # The suite of issue 7: 1:1 stiff, 1:48 with a wide gap, nonlinear 1:5, ~1 kHz resonance.
-    by_name = {stem: load_plant(PLANTS_DIR / f"{stem}.toml") for stem in TWO_MASS}
+    by_name = {stem: load_plant(PLANTS / f"{stem}.toml") for stem in TWO_MASS}
 
     def params(stem: str):
         p = by_name[stem]
@@ -275,7 +275,7 @@ def test_eqs_1_to_9_match_linear_model_hypothesis(
 @pytest.mark.filterwarnings("ignore::scipy.signal.BadCoefficients")
 def test_montech_poles_and_zeros_agree_with_ss2zpk() -> None:
     # Independent route to the zeros: scipy's transfer-function zeros (minus the cancelled s = 0).
-    plant = load_plant(PLANTS_DIR / "montech-belt.toml")
+    plant = load_plant(PLANTS / "montech-belt.toml")
     A, B, C = mechanical_state_space(plant)
     z, p, k = scipy.signal.ss2zpk(A, B, C, np.zeros((1, 1)))
     scale = float(np.max(np.abs(p)))
@@ -289,7 +289,7 @@ def test_montech_poles_and_zeros_agree_with_ss2zpk() -> None:
 
 
 def test_shipped_two_mass_plants_have_the_intended_values() -> None:
-    m = load_plant(PLANTS_DIR / "montech-belt.toml")
+    m = load_plant(PLANTS / "montech-belt.toml")
     pm = two_mass_parameters(m.motor.J, m.loads[0].J, m.loads[0].c, m.loads[0].d)
     j_load = m.loads[0].J  # lower-case names: ruff's SIM300 takes upper-case attributes for constants
     assert j_load == pytest.approx(2.9 * m.motor.J)
@@ -298,7 +298,7 @@ def test_shipped_two_mass_plants_have_the_intended_values() -> None:
     d_z = pm.D_Z
     assert d_z == pytest.approx(0.02, abs=1e-4)
 
-    t = load_plant(PLANTS_DIR / "two-mass-1to9.toml")
+    t = load_plant(PLANTS / "two-mass-1to9.toml")
     pt = two_mass_parameters(t.motor.J, t.loads[0].J, t.loads[0].c, t.loads[0].d)
     j_load = t.loads[0].J
     assert j_load == pytest.approx(9.0 * t.motor.J)
@@ -367,7 +367,7 @@ def test_two_mass_parameters_undamped() -> None:
 
 
 def test_three_mass_chain_has_two_resonances_below_1khz() -> None:
-    plant = load_plant(PLANTS_DIR / "three-mass-chain.toml")
+    plant = load_plant(PLANTS / "three-mass-chain.toml")
     assert plant.n_masses == 3
     A, B, C = mechanical_state_space(plant)
     ev = np.linalg.eigvals(A)
@@ -391,7 +391,7 @@ def test_three_mass_chain_has_two_resonances_below_1khz() -> None:
 
 
 def test_state_space_structure_and_low_frequency_gain_three_mass() -> None:
-    plant = load_plant(PLANTS_DIR / "three-mass-chain.toml")
+    plant = load_plant(PLANTS / "three-mass-chain.toml")
     A, B, C = mechanical_state_space(plant)
     n = plant.n_masses
     assert A.shape == (2 * n, 2 * n)
@@ -430,7 +430,7 @@ def test_state_space_hand_built_two_mass_with_viscous_friction() -> None:
 
 
 def test_rigid_motor_model() -> None:
-    plant = load_plant(PLANTS_DIR / "rigid-motor.toml")
+    plant = load_plant(PLANTS / "rigid-motor.toml")
     assert plant.n_masses == 1
     assert plant.loads == ()
     assert plant.stiffness().shape == (0,)
@@ -452,7 +452,7 @@ def test_rigid_motor_model() -> None:
 
 @pytest.mark.parametrize("stem", SHIPPED)
 def test_shipped_plants_load(stem: str) -> None:
-    path = PLANTS_DIR / f"{stem}.toml"
+    path = PLANTS / f"{stem}.toml"
     plant = load_plant(path)
     assert plant.name == stem
     assert plant.source == str(path)
@@ -577,7 +577,7 @@ def test_every_range_bound_gives_a_working_drive(mutate: Callable[[dict[str, Any
     """At each bound the plant loads, every parameter of its drive fits its object (REAL32 or INTEGER32:
     the object dictionary builds), and 50 ms of enabled running leave the plant state finite (no
     bad_plant_state)."""
-    data = tomllib.loads((PLANTS_DIR / "two-mass-1to5-friction-backlash.toml").read_text())
+    data = tomllib.loads((PLANTS / "two-mass-1to5-friction-backlash.toml").read_text())
     mutate(data)
     plant = plant_from_dict(data)
     od = build_object_dictionary(plant)

@@ -12,21 +12,15 @@ import can
 import numpy as np
 import pytest
 
-from tuner_host.cli import analyse_frames, main, play
+from tuner_host.cli import main, play
 from tuner_host.logfile import read_log
-from tuner_host.replay import Frames, ReplayError
-from tuner_host.report import complex_from_json
-
-
-@pytest.fixture(scope="module")
-def live(live_session):
-    """A live session on the default plant, with its report and CAN log (one per test run)."""
-    return live_session
+from tuner_host.replay import Frames, ReplayError, replay_frames
+from tuner_host.report_json import complex_from_json
 
 
 def replay(path: Path, **kwargs) -> dict:
     log = read_log(path)
-    reports = analyse_frames(Frames.from_log(log), kwargs.get("node_id"), 1.0, {})
+    reports = replay_frames(Frames.from_log(log), kwargs.get("node_id"), 1.0)
     assert len(reports) == 1
     return reports[0]
 
@@ -45,13 +39,13 @@ def assert_same(replayed: dict, live: dict) -> None:
     assert replayed["outcome"] == live["outcome"]
 
 
-def test_replay_of_the_candump_log_is_bit_for_bit(live):
-    report, log = live
+def test_replay_of_the_candump_log_is_bit_for_bit(montech_session):
+    report, log = montech_session.report, montech_session.log
     assert_same(replay(log), report)
 
 
-def test_replay_command_writes_the_same_report(live, tmp_path, capsys):
-    report, log = live
+def test_replay_command_writes_the_same_report(montech_session, tmp_path, capsys):
+    report, log = montech_session.report, montech_session.log
     assert main(["replay", str(log), "--node-id", "1", "--report", str(tmp_path / "r"), "--json"]) == 0
     printed = json.loads(capsys.readouterr().out)
     assert printed["result"] == report["result"]
@@ -60,9 +54,9 @@ def test_replay_command_writes_the_same_report(live, tmp_path, capsys):
 
 
 @pytest.mark.parametrize("suffix", [".asc", ".blf"])
-def test_replay_of_python_can_formats(live, tmp_path, suffix):
+def test_replay_of_python_can_formats(montech_session, tmp_path, suffix):
     """The same traffic written by python-can's Logger as asc / blf replays to the same result."""
-    report, log = live
+    report, log = montech_session.report, montech_session.log
     path = tmp_path / f"session{suffix}"
     with can.Logger(str(path)) as writer:
         for message in can.LogReader(str(log)):
@@ -89,8 +83,8 @@ def _damaged(lines: list[str], rng: np.random.Generator) -> list[str]:
     return out
 
 
-def test_replay_of_a_damaged_log(live, tmp_path):
-    report, log = live
+def test_replay_of_a_damaged_log(montech_session, tmp_path):
+    report, log = montech_session.report, montech_session.log
     lines = log.read_text().splitlines()
     damaged = tmp_path / "damaged.log"
     damaged.write_text("\n".join(_damaged(lines, np.random.default_rng(1))) + "\n")
@@ -99,7 +93,9 @@ def test_replay_of_a_damaged_log(live, tmp_path):
     assert sum(d.count for d in parsed.dropcounts) > 0
     replayed = replay(damaged, node_id=1)
     assert_same(replayed, report)
-    assert replayed["replay"]["foreign_frames"] > 0 if "foreign_frames" in replayed["replay"] else True
+    # every frame _damaged mixed in is foreign: 5 per 997 lines, the backwards stamp per 4001
+    inserted = 5 * len(range(0, len(lines), 997)) + len(range(0, len(lines), 4001))
+    assert replayed["replay"]["foreign_frames"] == inserted
 
 
 def _stream_window_rows(lines: list[str]) -> list[list[int]]:
@@ -116,10 +112,10 @@ def _stream_window_rows(lines: list[str]) -> list[list[int]]:
     return windows
 
 
-def test_replay_reports_lost_stream_frames(live, tmp_path, capsys):
+def test_replay_reports_lost_stream_frames(montech_session, tmp_path, capsys):
     """2 % of the verification's stream frames removed: within the live rule (5 %), the loss is
     reported for that measurement, and the result (designed from the open loop) is the live one."""
-    report, log = live
+    report, log = montech_session.report, montech_session.log
     lines = log.read_text().splitlines()
     longest = max(len(w) for w in _stream_window_rows(lines))
     verification = [w for w in _stream_window_rows(lines) if len(w) > 0.9 * longest][-1]
@@ -135,14 +131,14 @@ def test_replay_reports_lost_stream_frames(live, tmp_path, capsys):
     assert f"{last['lost']} samples lost ({100 * last['lost_share']:.2f} %)" in captured.err
 
 
-def test_replay_in_small_chunks_is_bit_for_bit(live, monkeypatch):
+def test_replay_in_small_chunks_is_bit_for_bit(montech_session, monkeypatch):
     """The log read in 4 kB blocks (SDO transfers and stream windows across chunk boundaries)
     replays to the same result and FRFs as in one piece."""
     import tuner_host.logfile as logfile
     from tuner_host.logfile import iter_log
     from tuner_host.replay import LogReplay, replay_session
 
-    report, log = live
+    report, log = montech_session.report, montech_session.log
     monkeypatch.setattr(logfile, "_BLOCK_CHARS", 4096)
     replay_ = LogReplay(1)
     sessions, chunks = [], 0
@@ -164,10 +160,10 @@ def test_a_log_without_a_measurement_says_so(tmp_path, capsys):
     assert main(["replay", str(tmp_path / "missing.log")]) == 2
 
 
-def test_playback_to_a_listener_equals_the_offline_replay(live, capsys):
+def test_playback_to_a_listener_equals_the_offline_replay(montech_session, capsys):
     """Playback onto one virtual bus, `servo-tune listen` on another handle of it: the listener's
     result equals the live (and so the offline) one."""
-    report, log = live
+    report, log = montech_session.report, montech_session.log
     channel = f"play-{uuid.uuid4().hex}"
     outcome: dict = {}
 
@@ -200,7 +196,7 @@ def test_playback_to_a_listener_equals_the_offline_replay(live, capsys):
 
 def _with_passive_stream(lines: list[str], frames: int) -> str:
     """The session log followed by `frames` of node 1's stream outside any session (a stream left on)."""
-    from drive_emulator.stream import pack_velocity_frames
+    from drive_emulator.contract.stream import pack_velocity_frames
 
     channel = lines[0].split()[1]
     tick = np.arange(frames, dtype=np.int64)
@@ -211,7 +207,7 @@ def _with_passive_stream(lines: list[str], frames: int) -> str:
     return "\n".join([*lines, *passive]) + "\n"
 
 
-def test_replay_memory_does_not_grow_with_the_stream(live, tmp_path, capsys, monkeypatch):
+def test_replay_memory_does_not_grow_with_the_stream(montech_session, tmp_path, capsys, monkeypatch):
     """Replay streams the log: the session followed by ten times the passive stream (200,000 frames
     instead of 20,000) peaks (tracemalloc) within 10 % of the same memory (before: every frame of the
     log was held as arrays, about 60 bytes each)."""
@@ -221,7 +217,7 @@ def test_replay_memory_does_not_grow_with_the_stream(live, tmp_path, capsys, mon
 
     # blocks of 256 kB: the parse's own peak stays well below the analysis', which is the same for both
     monkeypatch.setattr(logfile, "_BLOCK_CHARS", 1 << 18)
-    _, log = live
+    log = montech_session.log
     lines = log.read_text().splitlines()
     peaks = []
     for frames in (20_000, 200_000):

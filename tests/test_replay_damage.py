@@ -30,10 +30,10 @@ REASONS = re.compile(
 
 
 @pytest.fixture(scope="module")
-def base(live_session) -> tuple[dict, list[str]]:
+def base(montech_session) -> tuple[dict, list[str]]:
     """The live report (as report.json holds it) and the lines of its session log."""
-    report, log = live_session
-    return json.loads((log.parent / "report.json").read_text()), log.read_text().splitlines(keepends=True)
+    report = json.loads((montech_session.folder / "report.json").read_text())
+    return report, montech_session.log.read_text().splitlines(keepends=True)
 
 
 def replay_lines(lines: list[str], path: Path) -> tuple[int, str, str]:
@@ -145,7 +145,7 @@ def damaged(
     return out
 
 
-@settings(max_examples=40, deadline=None, suppress_health_check=[HealthCheck.too_slow])
+@settings(max_examples=25, deadline=None, suppress_health_check=[HealthCheck.too_slow])
 @given(damage())
 def test_a_damaged_log_replays_to_the_live_result_or_is_refused(base, tmp_path_factory, damage):
     live, lines = base

@@ -13,18 +13,9 @@ import numpy as np
 import pytest
 from rich.console import Console
 
-from tuner_host.report import (
-    PLOT_NAMES,
-    complex_from_json,
-    complex_to_json,
-    console_table,
-    crossover_hz,
-    peaking_oval,
-    to_json_safe,
-    write_html,
-    write_plots,
-    write_report,
-)
+from tuner_host.metrics import crossover_hz, peaking_oval
+from tuner_host.report import PLOT_NAMES, console_table, write_html, write_plots, write_report
+from tuner_host.report_json import complex_from_json, complex_to_json, to_json_safe
 
 TS_V = 1.0 / 4000.0
 PNG_MAGIC = b"\x89PNG\r\n\x1a\n"
@@ -272,7 +263,7 @@ def test_crossover_helper():
     L = 1.0 / (1j * f / 50.0)  # integrator through 0 dB at 50 Hz
     assert crossover_hz(f, L) == pytest.approx(50.0, rel=1e-6)
     assert crossover_hz(f, 10 * L) == pytest.approx(500.0, rel=1e-6)
-    assert crossover_hz(f, 0.001 * L) is None
+    assert math.isnan(crossover_hz(f, 0.001 * L))
 
 
 # ---------------------------------------------------------------------------------------------- Nichols oval

@@ -10,7 +10,7 @@ import scipy.signal
 from hypothesis import assume, given, settings
 from hypothesis import strategies as st
 
-from drive_emulator.timing import TS_V
+from drive_emulator.contract.timing import TS_V
 from tuner_host.stability import nyquist
 
 F_GRID = np.geomspace(0.05, 0.999 / (2 * TS_V), 6000)
@@ -117,7 +117,7 @@ def test_bad_arguments() -> None:
 def test_loop_metrics_phase_starts_below_zero() -> None:
     # A type-2 loop whose lowest bin lies just past -180 deg (angle() gives +179 deg there) must
     # still read its true margins, not a phase margin shifted by a turn.
-    from drive_emulator.model import loop_metrics
+    from tuner_host.metrics import loop_metrics
 
     J = 1.5e-4
     num, den = discrete_loop(J, 0.0, 0.0, 0.0, 2 * math.pi * 100 * J, 0.002, 1)

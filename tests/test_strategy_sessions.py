@@ -3,19 +3,21 @@ are the properties that must hold whatever the figures)."""
 
 from __future__ import annotations
 
-import json
-from pathlib import Path
+import re
 
+import numpy as np
 import pytest
-from sessions import tune
+from conftest import PLANTS
+from sessions import bench, tune
 from test_replay import assert_same
+from test_tuner_session import assert_restored
 
-from tuner_host.cli import analyse_frames
+from tuner_host.inertia import STEP_DB
 from tuner_host.logfile import read_log
-from tuner_host.replay import Frames
-from tuner_host.session import TuningError
+from tuner_host.replay import Frames, replay_frames
+from tuner_host.session import TuneOptions, TuningError, TuningSession
+from tuner_host.verification import INERTIA_ATTEMPTS
 
-PLANTS = Path(__file__).resolve().parent.parent / "plants"
 TARGET_DB = 1.0
 
 
@@ -33,9 +35,10 @@ def test_optimal_session_keeps_the_limit_and_is_robust(optimal_montech) -> None:
     strategy = report["strategy"]
     assert strategy["strategy"] == "optimal"
     assert strategy["robustness"]["holds"]
-    paper = strategy["paper"]
-    if strategy["optimal"]["paper_robust"]:
-        assert report["predicted"]["bandwidth_hz"] >= paper["predicted"]["bandwidth_hz"]
+    # the paper's design is not robust on the belt drive (test_strategies checks that on the real varied
+    # plants); the optimiser's robust design is the wider one
+    assert strategy["optimal"]["paper_robust"] is False
+    assert report["predicted"]["bandwidth_hz"] > strategy["paper"]["predicted"]["bandwidth_hz"]
     # what the drive holds is what the report says
     assert float(firmware.get("velocity_loop.Kp")) == pytest.approx(report["result"]["Kp"], rel=1e-6)
     types = [f["type"] for f in report["result"]["filters"]]
@@ -45,34 +48,46 @@ def test_optimal_session_keeps_the_limit_and_is_robust(optimal_montech) -> None:
 def test_replay_of_an_optimal_session_gives_the_same_result(optimal_montech) -> None:
     report, _, tmp = optimal_montech
     log = read_log(tmp / "report" / "session.log")
-    replayed = analyse_frames(Frames.from_log(log), 1, TARGET_DB, {}, strategy="optimal")
+    replayed = replay_frames(Frames.from_log(log), 1, TARGET_DB, strategy="optimal")
     assert len(replayed) == 1
     assert_same(replayed[0], report)
 
 
 def test_inertia_session_never_commits_a_failed_loop(tmp_path) -> None:
-    # On the belt drive the rigid-body rule breaks the target; the stiffness steps down, and when the
-    # verification still fails, the session rolls back to the original parameters.
-    plant = PLANTS / "montech-belt.toml"
-    try:
-        report, firmware = tune(plant, tmp_path, strategy="inertia")
-    except TuningError as error:
-        assert "original parameters are in place" in str(error)
-        report = json.loads((tmp_path / "report" / "report.json").read_text())
-        assert report["outcome"] == "rolled_back"
-        assert report["verified"]["peaking_db"] > TARGET_DB + 0.5
-        assert any("verification 1" in m for m in report["messages"])
-        return
-    # or it was tuned within the target, and narrower than the paper's prediction on the same data
-    assert report["verified"]["peaking_db"] <= TARGET_DB + 0.5
-    assert report["verified"]["bandwidth_hz"] < report["strategy"]["paper"]["predicted"]["bandwidth_hz"]
-    assert report["result"]["filters"] == []
-    del firmware
+    # On the belt drive the rigid-body rule breaks the target (peaking near 31 dB predicted); each failed
+    # verification lowers the stiffness one step (Kp down, Tn up), all INERTIA_ATTEMPTS fail, and the
+    # session rolls back: the drive keeps its original parameters.
+    with bench(PLANTS / "montech-belt.toml", tmp_path) as (drive, network, client):
+        original = drive.firmware.params.as_dict(writable_only=True)
+        session = TuningSession(network, client, TuneOptions(strategy="inertia"))
+        with pytest.raises(TuningError, match="original parameters are in place"):
+            session.run()
+        firmware = drive.firmware
+    report = session.report
+    assert report["outcome"] == "rolled_back"
+    assert report["verified"]["peaking_db"] > TARGET_DB + 0.5
+    verifications = [m for m in report["messages"] if m.startswith("verification ")]
+    numbered = [
+        re.match(r"verification (\d+): peaking ([\d.]+) dB.*; (backing off|giving up)", m)
+        for m in verifications
+    ]
+    assert all(numbered), verifications
+    assert [int(m[1]) for m in numbered] == list(range(1, INERTIA_ATTEMPTS + 1)), verifications
+    assert [m[3] for m in numbered] == ["backing off"] * (INERTIA_ATTEMPTS - 1) + ["giving up"]
+    measured_db = [float(m[2]) for m in numbered]
+    assert (np.diff(measured_db) < 0).all(), measured_db  # each step softer, less peaking
+    # The first verification had the rule's gains after the stability guard; every one after it a step
+    # softer: the last design is INERTIA_ATTEMPTS - 1 steps below the first.
+    inertia = report["strategy"]["inertia"]
+    steps_db = inertia["guard_steps_db"] + (INERTIA_ATTEMPTS - 1) * STEP_DB
+    assert report["result"]["Kp"] == pytest.approx(inertia["rule"]["Kp"] * 10 ** (-steps_db / 20), rel=1e-9)
+    assert report["result"]["Tn"] == pytest.approx(inertia["rule"]["Tn"] * 10 ** (steps_db / 20), rel=1e-9)
+    assert_restored(firmware, original)
 
 
 def test_friction_plant_tunes_at_a_velocity_offset_and_reports_the_coherence(tmp_path) -> None:
     plant = PLANTS / "two-mass-1to5-friction-backlash.toml"
-    report, firmware = tune(plant, tmp_path / "offset", velocity_offset=20.0)
+    report, firmware = tune(plant, tmp_path / "offset", report=False, velocity_offset=20.0)
     assert report["outcome"] == "tuned"
     assert report["measurement"]["excitation"]["velocity_offset"] == 20.0
     at_offset = report["coherence"]

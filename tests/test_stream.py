@@ -1,9 +1,8 @@
-"""Tests of drive_emulator.stream (the TPDO2/TPDO3 sample stream) and of dbc/servostar-emu.dbc."""
+"""Tests of drive_emulator.contract.stream (the TPDO2/TPDO3 sample stream) and of dbc/servostar-emu.dbc."""
 
 from __future__ import annotations
 
 import itertools
-from pathlib import Path
 
 import can
 import cantools
@@ -12,8 +11,8 @@ import pytest
 from hypothesis import given, settings
 from hypothesis import strategies as st
 
-from drive_emulator import stream
-from drive_emulator.stream import (
+from drive_emulator.contract.resources import DBC_FILE
+from drive_emulator.contract.stream import (
     COUNTER_BITS,
     STREAM_SCALE_CURRENT,
     STREAM_SCALE_VELOCITY,
@@ -25,7 +24,7 @@ from drive_emulator.stream import (
     stream_bus_load,
 )
 
-DBC_PATH = Path(__file__).resolve().parents[1] / "dbc" / "servostar-emu.dbc"
+DBC_PATH = DBC_FILE  # the packaged copy; tests/test_packaging.py checks dbc/ equals it
 MOD = 1 << COUNTER_BITS
 RAW_MAX = (1 << 23) - 1
 RAW_MIN = -(1 << 23)
@@ -429,8 +428,3 @@ def test_dbc_nmt_and_sdo_round_trip(db) -> None:
     data = db.encode_message(0x581, response)
     assert data == bytes([0x4B, 0x41, 0x60, 0x00, 0x37, 0x12, 0, 0])
     assert db.decode_message(0x581, data) == response
-
-
-def test_module_constants() -> None:
-    assert stream.STREAM_SCALE_VELOCITY == 1e-4 and stream.STREAM_SCALE_CURRENT == 1e-5
-    assert stream.COUNTER_BITS == 14

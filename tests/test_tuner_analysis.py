@@ -1,7 +1,7 @@
 """The tuner's analysis core on data from the offline drive: FRF estimate, lead fit, filters, PI design.
 
 Measurements are made as the tuner makes them: PRBS at the velocity command, P-only loop, filters off,
-simulated with ``drive_emulator.simulate``; the analytic loop of ``drive_emulator.model`` is the
+simulated with ``drive_emulator.simulate``; the analytic loop of ``drive_emulator.contract.model`` is the
 reference they are checked against.
 """
 
@@ -9,16 +9,14 @@ from __future__ import annotations
 
 import dataclasses
 import math
-from pathlib import Path
 
 import numpy as np
 import pytest
+from conftest import KP_MEAS, PLANTS, prbs_measurement
 
-from drive_emulator.excitation import ExcitationSpec, excited_bins
-from drive_emulator.filters import FilterSpec
-from drive_emulator.model import loop_metrics, open_loop_response, pi_response, plant_response
-from drive_emulator.plant import Plant, load_plant, plant_from_dict, two_mass_parameters
-from drive_emulator.simulate import simulate
+from drive_emulator.contract.filters import FilterSpec
+from drive_emulator.contract.model import open_loop_response, pi_response, plant_response
+from drive_emulator.contract.plant import Plant, load_plant, plant_from_dict, two_mass_parameters
 from tuner_host.fit import (
     MotorData,
     choose_lag_filter,
@@ -28,46 +26,13 @@ from tuner_host.fit import (
     propose_hf_filter,
 )
 from tuner_host.frf import estimate_loop, naive_open_loop, regenerate_excitation
-from tuner_host.pi_design import design_pi, peak_db, predict
+from tuner_host.metrics import loop_metrics, peak_db
+from tuner_host.pi_design import design_pi, predict
 
-PLANTS = Path(__file__).resolve().parent.parent / "plants"
-KP_MEAS = 0.05  # A/(rad/s): the P-only measuring gain
 BITS = 11
 N = (1 << BITS) - 1  # period, ticks (0.512 s, 1.95 Hz resolution)
 MP_DB = 1.0
 MAX_DB, MAX_DEG = 1.0, 5.0  # G accuracy bounds, 10 Hz .. 1 kHz, where coherence >= 0.9
-
-
-@dataclasses.dataclass(frozen=True)
-class Measured:
-    plant: Plant
-    signals: object
-    spec: ExcitationSpec
-    bins: np.ndarray
-
-
-def measure(plant: Plant, periods: int = 6, amplitude: float = 15.0, seed: int = 1) -> Measured:
-    spec = ExcitationSpec(kind="prbs", amplitude=amplitude, prbs_bits=BITS, prbs_divider=1)
-    settings = {
-        "excitation.kind": "prbs",
-        "excitation.amplitude": amplitude,
-        "excitation.prbs_bits": BITS,
-        "excitation.prbs_divider": 1,
-        "velocity_loop.Kp": KP_MEAS,
-        "velocity_loop.Tn": 0.0,  # integral off (paper, step 1)
-        # The drive stops the excitation after max_duration_s (default 60 s); the regenerated one would not.
-        "excitation.max_duration_s": periods * N * 2.5e-4 + 1.0,
-    }
-    result = simulate(plant, periods * N * 2.5e-4, settings, seed=seed)
-    return Measured(plant, result.signals, spec, excited_bins(spec))
-
-
-def estimate(m: Measured, tick=None, keep=None):
-    s = m.signals
-    tick = s.tick if tick is None else tick
-    sel = slice(None) if keep is None else keep
-    x = regenerate_excitation(m.spec, tick[sel], int(tick[0]))
-    return estimate_loop(tick[sel], s.e[sel], s.v[sel], x, N, m.bins, int(tick[0]))
 
 
 def measured_G(meas) -> np.ndarray:
@@ -82,14 +47,9 @@ def g_errors(f_hz, G, G_ref, coherence):
 
 
 @pytest.fixture(scope="module")
-def montech() -> Plant:
-    return load_plant(PLANTS / "montech-belt.toml")
-
-
-@pytest.fixture(scope="module")
 def montech_meas(montech):
-    m = measure(montech)
-    return m, estimate(m)
+    m = prbs_measurement(montech)
+    return m, m.estimate()
 
 
 # ------------------------------------------------------------------------------------------ frf
@@ -119,8 +79,8 @@ def test_instrument_estimator_is_unbiased_under_velocity_noise(montech):
     # -|S N|^2 term (biased towards -1 where |L| is small); the excitation is uncorrelated with it.
     # Many periods, so that the random error at the coherence >= 0.9 bins is well inside the bounds.
     noisy = dataclasses.replace(montech, drive=dataclasses.replace(montech.drive, velocity_noise=5.0))
-    m = measure(noisy, periods=200, amplitude=20.0)
-    meas = estimate(m)
+    m = prbs_measurement(noisy, periods=200, amplitude=20.0)
+    meas = m.estimate()
     s = m.signals
     naive = naive_open_loop(s.tick, s.e, s.v, N, m.bins, 0) / pi_response(KP_MEAS, 0.0, meas.freq_hz)
     G_ref = plant_response(montech, meas.freq_hz)
@@ -147,7 +107,7 @@ def test_lost_samples_are_filled_from_their_phase(montech_meas, montech):
     keep[lost] = False
     keep[4 * N + 100 : 4 * N + 400] = False  # a run of lost frames, period 4
     keep[N // 2] = False  # inside the skipped transient period: not counted
-    meas = estimate(m, keep=keep)
+    meas = m.estimate(keep=keep)
     # the lost samples after the transient are filled from the same phase of the other periods
     assert meas.samples_filled == 5 + 300
     assert meas.periods_used == 5
@@ -158,7 +118,7 @@ def test_lost_samples_are_filled_from_their_phase(montech_meas, montech):
     # 5 % of the samples lost at random, everywhere: still within the bounds
     keep = rng.random(n_ticks) > 0.05
     keep[: 2 * N] = True
-    meas = estimate(m, keep=keep)
+    meas = m.estimate(keep=keep)
     assert meas.samples_filled > 0.03 * meas.periods_used * N
     db, deg, sel = g_errors(meas.freq_hz, measured_G(meas), G_ref, meas.coherence)
     assert sel.sum() > 400
@@ -187,7 +147,7 @@ def test_too_few_periods_is_an_error(montech_meas):
     m, _ = montech_meas
     keep = m.signals.tick - m.signals.tick[0] < 2 * N + N // 2
     with pytest.raises(ValueError, match="whole period"):
-        estimate(m, keep=keep)
+        m.estimate(keep=keep)
 
 
 # ------------------------------------------------------------------------------------------ fit
@@ -233,7 +193,7 @@ def test_montech_lead_fit_finds_the_belt_resonances(montech_meas, montech):
 
 
 def _choice(plant: Plant):
-    meas = estimate(measure(plant))
+    meas = prbs_measurement(plant).estimate()
     f = meas.freq_hz
     H = gain_increase_effect(measured_G(meas), motor_only_response(MotorData.from_plant(plant), f))
     fit = fit_lead(f, H, meas.coherence)
@@ -343,7 +303,7 @@ def test_lag_filter_widens_the_montech_loop(montech_G, montech):
 @pytest.mark.parametrize("plant_file, use_lag", [("montech-belt", True), ("rigid-motor", False)])
 def test_prediction_agrees_with_the_analytic_model(plant_file, use_lag):
     plant = load_plant(PLANTS / f"{plant_file}.toml")
-    meas = estimate(measure(plant))
+    meas = prbs_measurement(plant).estimate()
     f, G = meas.freq_hz, measured_G(meas)
     filters = ()
     if use_lag:
@@ -390,7 +350,10 @@ def test_hf_filter_only_where_it_helps(montech_G):
     G = plant_response(_hf_plant(), f)
     base = design_pi(f, G)
     spec = propose_hf_filter(f, G, None, (), design_pi, MP_DB)
-    assert spec is not None and spec.type in ("notch", "lowpass2")
+    # Both trials at the 614 Hz peak widen the loop and stay stable detuned; the notch wins (clear
+    # bandwidth 225 against 174 Hz): it takes out the resonance alone, where the low pass at 0.8 times
+    # the peak costs phase at the crossover too.
+    assert spec is not None and spec.type == "notch"
     better = design_pi(f, G, filters=(spec,))
     _assert_valid(better)
     print(
@@ -401,7 +364,7 @@ def test_hf_filter_only_where_it_helps(montech_G):
     # The resonance as the data shows it (G = G_motor H, with the back-EMF), not at eq. 2's 866 Hz.
     H = G / motor_only_response(MotorData.from_plant(_hf_plant()), f)
     f_peak = f[np.argmax(np.abs(H))]
-    assert abs((spec.fN if spec.type == "notch" else spec.fP / 0.8) / f_peak - 1) < 0.02
+    assert abs(spec.fN / f_peak - 1) < 0.02
     # Rigid motor and the montech belt with its lag filter: nothing to gain.
     G_rigid = plant_response(load_plant(PLANTS / "rigid-motor.toml"), f)
     assert propose_hf_filter(f, G_rigid, None, (), design_pi, MP_DB) is None

@@ -7,32 +7,25 @@ import errno
 import json
 import os
 import re
-import signal
-import subprocess
-import sys
 import threading
 import time
 import uuid
 from pathlib import Path
 
 import can
-import canopen
 import numpy as np
 import pytest
-from sessions import ENV, bench, hub_and_drive, tune
+from conftest import PLANTS
+from sessions import bench, tune
 
-from drive_emulator import kernel
+from drive_emulator.contract import bus
+from drive_emulator.contract.model import plant_response
+from drive_emulator.contract.plant import load_plant, two_mass_parameters
 from drive_emulator.firmware import Firmware
-from drive_emulator.model import plant_response
-from drive_emulator.plant import load_plant, two_mass_parameters
 from tuner_host.capture import StreamCapture
-from tuner_host.client import DriveClient
 from tuner_host.pi_design import design_pi
-from tuner_host.report import complex_from_json
+from tuner_host.report_json import complex_from_json
 from tuner_host.session import TuneOptions, TuningError, TuningSession
-
-ROOT = Path(__file__).resolve().parent.parent
-PLANTS = ROOT / "plants"
 
 
 def assert_restored(firmware: Firmware, original: dict) -> None:
@@ -45,17 +38,10 @@ def assert_restored(firmware: Firmware, original: dict) -> None:
     assert not changed, changed
 
 
-@pytest.fixture(scope="module")
-def montech_report(tmp_path_factory):
-    tmp = tmp_path_factory.mktemp("montech")
-    report, firmware = tune(PLANTS / "montech-belt.toml", tmp)
-    return report, firmware, tmp
-
-
-def test_measured_G_matches_the_analytic_model(montech_report):
+def test_measured_G_matches_the_analytic_model(montech_session):
     """The session's G (from L = V/E over CAN) against drive-model.md's loop: within 1 dB and 5 deg
     from 10 Hz to 1 kHz wherever the coherence is >= 0.9."""
-    report, firmware, _ = montech_report
+    report, firmware = montech_session.report, montech_session.firmware
     f = np.array(report["plant_frf"]["freq_hz"])
     G = complex_from_json(report["plant_frf"]["G"])
     coherence = np.array(report["measurement"]["coherence"])
@@ -66,9 +52,9 @@ def test_measured_G_matches_the_analytic_model(montech_report):
     assert np.abs(np.degrees(np.angle(ratio))).max() < 5.0
 
 
-def test_montech_lead_fit_finds_the_resonances(montech_report):
+def test_montech_lead_fit_finds_the_resonances(montech_session):
     """fZ and fP of the lead fit within 5 % of the plant's f_AR and f_R (paper eqs. 1-2)."""
-    report, firmware, _ = montech_report
+    report, firmware = montech_session.report, montech_session.firmware
     load = firmware.plant.loads[0]
     tm = two_mass_parameters(firmware.plant.motor.J, load.J, load.c, load.d)
     lead = report["fit"]["lead"]
@@ -76,9 +62,8 @@ def test_montech_lead_fit_finds_the_resonances(montech_report):
     assert lead["fP"] == pytest.approx(tm.f_R_hz, rel=0.05)
 
 
-def test_montech_session_outputs(montech_report):
-    report, firmware, tmp = montech_report
-    folder = tmp / "report"
+def test_montech_session_outputs(montech_session):
+    report, firmware, folder = montech_session.report, montech_session.firmware, montech_session.folder
     for name in (
         "report.json",
         "report.html",
@@ -132,13 +117,13 @@ def test_montech_session_outputs(montech_report):
 
 
 @pytest.mark.parametrize("plant_name", ["rigid-motor", "two-mass-1to9", "montech-belt"])
-def test_verified_loop_keeps_the_target(plant_name, tmp_path, montech_report):
+def test_verified_loop_keeps_the_target(plant_name, tmp_path, montech_session):
     """Verified peaking within 0.5 dB of the target, verified bandwidth within 10 % of the predicted;
     no filter on the rigid motor; on the compliant plants the filter beats the best PI-only tuning."""
     if plant_name == "montech-belt":
-        report = montech_report[0]
+        report = montech_session.report
     else:
-        report, _ = tune(PLANTS / f"{plant_name}.toml", tmp_path)
+        report, _ = tune(PLANTS / f"{plant_name}.toml", tmp_path, report=False)
     target = report["target"]["peaking_db"]
     verified, predicted = report["verified"], report["predicted"]
     assert report["outcome"] == "tuned"
@@ -167,7 +152,7 @@ def test_measured_G_with_velocity_noise(tmp_path):
     # of about sqrt((1 - 0.9) / (2 P 0.9)) rad: 4.8 deg at 8 periods, so a few bins near the threshold
     # broke 5 deg in about a third of the runs. 64 periods of a 10-bit PRBS (3.9 Hz resolution) bring it
     # to 1.7 deg.
-    report, _ = tune(noisy, tmp_path, dry_run=True, periods=64, prbs_bits=10)
+    report, _ = tune(noisy, tmp_path, report=False, dry_run=True, periods=64, prbs_bits=10)
     f = np.array(report["plant_frf"]["freq_hz"])
     G = complex_from_json(report["plant_frf"]["G"])
     coherence = np.array(report["measurement"]["coherence"])
@@ -206,7 +191,7 @@ def _run_with(
 
 def test_rollback_on_a_drive_fault(tmp_path):
     error, firmware, original = _run_with(
-        tmp_path, lambda drive, client, session: drive.firmware.raise_fault(kernel.FAULT_OVERSPEED)
+        tmp_path, lambda drive, client, session: drive.firmware.raise_fault(bus.FAULT_OVERSPEED)
     )
     assert "fault" in str(error) and "restored" in str(error)
     assert "drive disabled, excitation off (read back)" in str(error)
@@ -224,7 +209,8 @@ def test_rollback_on_a_heartbeat_gap(tmp_path):
     error, firmware, original = _run_with(tmp_path, gap)
     assert firmware.status().faults == ("host_heartbeat_lost",)
     assert_restored(firmware, original)
-    assert "restored" in str(error) or "original" in str(error)
+    # the host's rollback reads the drive back over the working bus: it confirms what the watchdog did
+    assert "the original parameters are in place" in str(error), str(error)
 
 
 def test_rollback_on_lost_samples(tmp_path, monkeypatch):
@@ -273,7 +259,7 @@ def test_a_measurement_that_lost_samples_once_is_measured_again(tmp_path, monkey
     monkeypatch.setattr(TuningSession, "_capture", first_open_loop_lossy)
     monkeypatch.setattr(StreamCapture, "on_message_received", dropping)
     monkeypatch.setattr(StreamCapture, "stop", stop_once)
-    report, firmware = tune(PLANTS / "rigid-motor.toml", tmp_path)
+    report, firmware = tune(PLANTS / "rigid-motor.toml", tmp_path, report=False)
     assert lossy["done"]
     assert report["outcome"] == "tuned"
     again = [m for m in report["messages"] if "measuring again" in m]
@@ -355,92 +341,6 @@ def test_a_stray_frame_on_the_stream_id_is_left_out(tmp_path):
     ], report["messages"]
 
 
-# ---------------------------------------------------------------------------------------------- processes
-def test_host_killed_mid_session_leaves_the_original_parameters(tmp_path):
-    """Three processes on a python-can-remote hub (127.0.0.1): the emulated drive, the tuner, and this
-    test as an observer. The tuner is killed with SIGKILL during its measurement: the drive's watchdog
-    restores its session snapshot and disables it."""
-    with hub_and_drive(tmp_path) as url:
-        network = canopen.Network()
-        network.connect(interface="remote", channel=url)
-        observer = DriveClient(network, 1, host_node_id=0x7E)
-        try:
-            observer.wait_for_node(5.0)
-            original = observer.read_all()
-            tuner = subprocess.Popen(
-                [sys.executable, "-m", "tuner_host", "tune", "--interface", "remote", "--channel", url],
-                stdout=subprocess.DEVNULL,
-                stderr=subprocess.DEVNULL,
-                env=ENV,
-            )
-            # Kill it once its measurement streams (its session is open, the measuring gains are in).
-            # The observer only listens meanwhile: two SDO clients on one server channel would mix up
-            # their transfers.
-            streaming = threading.Event()
-            network.subscribe(0x281, lambda *args: streaming.set())
-            assert streaming.wait(60.0), "the tuner never started measuring"
-            time.sleep(0.3)
-            tuner.send_signal(signal.SIGKILL)
-            tuner.wait(10)
-            assert _wait(lambda: observer.status().state == "fault", 5.0)
-            assert observer.status().faults == ("host_heartbeat_lost",)
-            assert not observer.excitation_running()
-            assert not observer.session_open()
-            now = observer.read_all()
-            assert {k: v for k, v in now.items() if v != original[k]} == {}
-        finally:
-            observer.close()
-            network.disconnect()
-
-
-def test_three_processes_on_the_hub(tmp_path):
-    """`make hub`, `drive-emulator run` and `servo-tune tune` as three processes over python-can-remote
-    on 127.0.0.1 (the cross-process bus for machines without vcan); the tuner's log replays offline to
-    the same result."""
-    with hub_and_drive(tmp_path) as url:
-        tuner = subprocess.run(
-            [
-                sys.executable,
-                "-m",
-                "tuner_host",
-                "tune",
-                "--interface",
-                "remote",
-                "--channel",
-                url,
-                "--report",
-                str(tmp_path / "report"),
-                "--json",
-            ],
-            capture_output=True,
-            text=True,
-            timeout=180,
-            env=ENV,
-        )
-    assert tuner.returncode == 0, tuner.stderr
-    report = json.loads(tuner.stdout)
-    assert report["outcome"] == "tuned"
-    assert abs(report["verified"]["peaking_db"] - 1.0) <= 0.5
-    from tuner_host.cli import analyse_frames
-    from tuner_host.logfile import read_log
-    from tuner_host.replay import Frames
-
-    replayed = analyse_frames(Frames.from_log(read_log(tmp_path / "report" / "session.log")), 1, 1.0, {})[0]
-    assert replayed["result"] == report["result"]
-
-
-def _wait(predicate, timeout_s: float) -> bool:
-    deadline = time.monotonic() + timeout_s
-    while time.monotonic() < deadline:
-        try:
-            if predicate():
-                return True
-        except (canopen.SdoCommunicationError, canopen.SdoAbortedError):
-            pass
-        time.sleep(0.05)
-    return False
-
-
 def test_measure_reports_the_present_loop_and_changes_nothing(tmp_path):
     """``measure``: the loop with the drive's present gains, measured against the analytic model of
     that loop; the drive keeps its parameters and ends disabled."""
@@ -449,7 +349,8 @@ def test_measure_reports_the_present_loop_and_changes_nothing(tmp_path):
         report = TuningSession(network, client, TuneOptions(measure_only=True)).run()
         assert_restored(drive.firmware, original)
         plant = drive.firmware.plant
-    from drive_emulator.model import loop_metrics, open_loop_response
+    from drive_emulator.contract.model import open_loop_response
+    from tuner_host.metrics import loop_metrics
 
     f = np.geomspace(1, 1999, 4000)
     expected = loop_metrics(

@@ -3,7 +3,7 @@
 Frames are only stored on arrival (bytes and arrival order); the tick of the newest frame is tracked
 incrementally from the 14-bit counter so that the session can wait for a tick. A frame whose counter
 does not continue the progression (a stray frame of another sender on the stream id) is left out and
-counted (``CounterProgression``). Decoding to arrays is vectorised (``drive_emulator.stream.decode_frames``)
+counted (``CounterProgression``). Decoding to arrays is vectorised (``contract.stream.decode_frames``)
 when the capture is taken.
 """
 
@@ -16,8 +16,8 @@ from typing import TypeVar
 import can
 import numpy as np
 
-from drive_emulator.stream import (
-    COB_VELOCITY_STREAM,
+from drive_emulator.contract.bus import COB_VELOCITY_STREAM
+from drive_emulator.contract.stream import (
     COUNTER_MODULO,
     STREAM_SCALE_VELOCITY,
     DecodedStream,

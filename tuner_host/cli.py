@@ -27,8 +27,7 @@ from .client import DriveClient, DriveError, check_node_id
 from .procedure import STRATEGIES
 from .session import TuneOptions, TuningError, TuningSession, fault_text
 
-ROOT = Path(__file__).resolve().parent.parent
-DEFAULT_PLANT = ROOT / "plants" / "montech-belt.toml"
+DEFAULT_PLANT = "montech-belt"  # the packaged plant `servo-tune demo` runs when given none
 PHASES = ("connect", "measure", "fit", "PI design", "write", "verify")
 
 console = Console(stderr=True, soft_wrap=True)  # messages stay whole lines when piped
@@ -98,7 +97,8 @@ def run_session(
 
 
 def _print_result(report: dict, as_json: bool) -> None:
-    from .report import console_table, to_json_safe
+    from .report import console_table
+    from .report_json import to_json_safe
 
     if as_json:
         print(json.dumps(to_json_safe(report), indent=2))
@@ -206,10 +206,17 @@ def _parse_value(text: str) -> float | int | str:
 
 def cmd_demo(args: argparse.Namespace) -> int:
     """Emulator and tuner in one process on python-can's virtual bus."""
-    from drive_emulator.emulator import DriveEmulator
-    from drive_emulator.plant import load_plant
+    from drive_emulator import emulator_missing
 
-    plant_path = Path(args.plant)
+    missing = emulator_missing()
+    if missing is not None:
+        console.print(f"servo-tune: error: demo: {missing}", markup=False)
+        return 2
+    from drive_emulator.contract.plant import load_plant
+    from drive_emulator.contract.resources import plant_file
+    from drive_emulator.emulator import DriveEmulator
+
+    plant_path = plant_file(args.plant)
     plant = load_plant(plant_path)
     channel = f"servo-tune-demo-{uuid.uuid4().hex[:8]}"
     report_dir = Path(args.report) if args.report else None
@@ -233,60 +240,19 @@ def cmd_demo(args: argparse.Namespace) -> int:
     return 0
 
 
-def analyse_frames(
-    frames, node_id: int | None, peaking_db: float, extra: dict, strategy: str = "paper"
-) -> list[dict]:
-    """Replay every session of `node_id` (or of every node) found in `frames` (a whole log in memory);
-    raises ``ReplayError`` when a session cannot be replayed as it ran, or none holds a tuning."""
-    from .replay import LogReplay, ReplayError
+def _replayed(chunks, replay, peaking_db: float, strategy: str, log_info, refused: list[str]):
+    """The reports of the sessions in `chunks` (``replay.replay_chunks``), each as soon as its session
+    ends; why a session cannot be replayed is printed and added to `refused` (a session that holds no
+    tuning is only noted)."""
+    from .replay import NotATuningSession, replay_chunks
 
-    replay = LogReplay(node_id)
-    refused: list[str] = []
-    reports = list(_replayed([frames], replay, peaking_db, strategy, extra, refused))
-    if refused:
-        raise ReplayError("; ".join(refused))
-    if not reports:
-        raise ReplayError(_nothing_replayed(replay))
-    return reports
-
-
-def _nothing_replayed(replay) -> str:
-    if not replay.trackers:
-        return "no node answered an SDO request in the log: it holds no measurement"
-    broken = [
-        f"node {node}: {t.decoder.n_problems} SDO frames out of order or missing"
-        for node, t in sorted(replay.trackers.items())
-        if t.decoder.n_problems
-    ]
-    return "the log holds no complete measurement of a tuning session" + (
-        f" ({'; '.join(broken)})" if broken else ""
-    )
-
-
-def _replayed(chunks, replay, peaking_db: float, strategy: str, extra, refused: list[str]):
-    """The reports of the sessions in `chunks` (``replay.Frames``, in log order), each as soon as its
-    session ends, with `extra` (a dict, or a function giving one then) and the frames counted so far in
-    their ``replay`` section; why a session cannot be replayed is printed and added to `refused` (a
-    session that holds no tuning is only noted)."""
-    from .replay import NotATuningSession, replay_sessions
-
-    def sessions():
-        for chunk in chunks:
-            yield from replay.feed(chunk)
-        yield from replay.finish()
-
-    for _, report, error in replay_sessions(sessions(), peaking_db, strategy):
+    for _, report, error in replay_chunks(chunks, replay, peaking_db, strategy, log_info):
         if isinstance(error, NotATuningSession):
             console.print(f"{error} (skipped)")
         elif error is not None:
             console.print(f"replay refused: {error}")
             refused.append(str(error))
         else:
-            report["replay"].update(
-                extra() if callable(extra) else extra,
-                frames=replay.frames,
-                foreign_frames=replay.foreign_frames,
-            )
             yield report
 
 
@@ -335,7 +301,7 @@ def _exit_status(outcomes: list[str], refused: list[str], replay) -> int:
     if refused:
         raise ReplayError(f"{len(refused)} session(s) cannot be replayed as they ran (see above)")
     if not outcomes:
-        raise ReplayError(_nothing_replayed(replay))
+        raise ReplayError(replay.nothing_replayed())
     return 3 if "rolled_back" in outcomes else 0
 
 
@@ -360,10 +326,10 @@ def cmd_replay(args: argparse.Namespace) -> int:
 
     refused: list[str] = []
 
-    def extra() -> dict:
+    def log_info() -> dict:
         return {"log": str(args.log), "broken_lines": log.n_problems, "dropcount": log.dropped}
 
-    reports = _replayed(chunks(), replay, args.peaking_db, args.strategy, extra, refused)
+    reports = _replayed(chunks(), replay, args.peaking_db, args.strategy, log_info, refused)
     outcomes = _show_reports(reports, Path(args.report) if args.report else None, args.json)
     return _exit_status(outcomes, refused, replay)
 
@@ -420,7 +386,7 @@ def cmd_listen(args: argparse.Namespace) -> int:
     import threading
     import time
 
-    from .replay import Frames, LogReplay
+    from .replay import Frames, LogReplay, ends_a_session
 
     try:
         bus = can.Bus(interface=args.interface, channel=args.channel, receive_own_messages=False)
@@ -436,16 +402,7 @@ def cmd_listen(args: argparse.Namespace) -> int:
     def on_message(message: can.Message) -> None:
         with lock:
             received.append(message)
-        data = message.data
-        # a commissioning-session commit or abort: 0x2100 sub 1 = 2 or 3, written to a node we watch
-        if (
-            0x600 < message.arbitration_id <= 0x67F
-            and message.arbitration_id - 0x600 in nodes
-            and len(data) == 8
-            and data[0] & 0xE0 == 0x20
-            and data[1:4] == b"\x00\x21\x01"
-            and data[4] in (2, 3)
-        ):
+        if not message.is_extended_id and ends_a_session(message.arbitration_id, bytes(message.data), nodes):
             ended[0] = time.monotonic()
 
     def taken() -> list[can.Message]:
@@ -478,7 +435,7 @@ def cmd_listen(args: argparse.Namespace) -> int:
 
     replay = LogReplay(args.node_id)
     refused: list[str] = []
-    reports = _replayed(chunks(), replay, args.peaking_db, args.strategy, {}, refused)
+    reports = _replayed(chunks(), replay, args.peaking_db, args.strategy, None, refused)
     outcomes = _show_reports(reports, Path(args.report) if args.report else None, args.json)
     return _exit_status(outcomes, refused, replay)
 
@@ -654,7 +611,11 @@ def build_parser() -> argparse.ArgumentParser:
     listen.set_defaults(func=cmd_listen)
 
     demo = sub.add_parser("demo", help="emulator and tuner in one process on the virtual bus")
-    demo.add_argument("--plant", default=str(DEFAULT_PLANT), help="plant file (default montech-belt)")
+    demo.add_argument(
+        "--plant",
+        default=DEFAULT_PLANT,
+        help=f"a packaged plant (e.g. rigid-motor) or a plant file (TOML); default {DEFAULT_PLANT}",
+    )
     demo.add_argument("--realtime", action="store_true", help="run the emulator in real time")
     _tune_arguments(demo)
     demo.set_defaults(func=cmd_demo, dry_run=False, save=False)

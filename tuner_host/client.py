@@ -22,9 +22,11 @@ from pathlib import Path
 
 import can
 import canopen
+from canopen.nmt import NMT_STATES
 from canopen.objectdictionary import ODRecord
 from canopen.sdo import SdoClient
 from canopen.sdo.constants import (
+    ABORT_APPLICATION_DEVICE_STATE,
     REQUEST_DOWNLOAD,
     REQUEST_SEGMENT_DOWNLOAD,
     REQUEST_SEGMENT_UPLOAD,
@@ -36,21 +38,21 @@ from canopen.sdo.constants import (
     RESPONSE_UPLOAD,
 )
 
-from drive_emulator.object_dictionary import velocity_from_bus, velocity_to_bus
+from drive_emulator.contract import bus
+from drive_emulator.contract.bus import ObjectAddress, velocity_from_bus, velocity_to_bus
+from drive_emulator.contract.resources import EDS_FILE
 
 from .fit import MotorData
 
-DEFAULT_EDS = Path(__file__).resolve().parent.parent / "dbc" / "servostar-emu.eds"
-CIA402_SERVO_DEVICE_TYPE = 0x00020192
-PARAMETER_INDICES = range(0x2000, 0x2100)  # the parameter table's records
+DEFAULT_EDS = EDS_FILE
+"""The EDS a tuner loads unless told otherwise: the packaged copy of ``dbc/servostar-emu.eds``."""
 HOST_ID_RANGE = range(0x40, 0x80)  # where a tuner picks its own node id when none is given
 HOST_ID_LISTEN_S = 0.3  # how long the tuner listens for the heartbeats of the nodes on the bus
 SDO_RESPONSE_TIMEOUT_S = 1.0  # canopen's default is 0.3 s
-SIGNATURE_SAVE = 0x65766173
-SIGNATURE_LOAD = 0x64616F6C
-EXCITATION_END_REASONS = ("none", "complete", "max_duration", "limit", "stopped")
-DRIVE_STATES = ("disabled", "enabled", "fault")
-FAULT_BITS = {1: "overspeed", 2: "current_clamp_time", 4: "bad_plant_state", 8: "host_heartbeat_lost"}
+_HEARTBEAT_OPERATIONAL = {name: code for code, name in NMT_STATES.items()}["OPERATIONAL"]
+# the watchdog and the session command: refused (device state) while another host's session is open,
+# and then the refusal names the session's owner
+_SESSION_GUARDED = (bus.CONSUMER_HEARTBEAT_TIME.index, bus.SESSION_COMMAND.index)
 
 
 class DriveError(RuntimeError):
@@ -76,12 +78,12 @@ _ANSWER_TO = {
 class MatchingSdoClient(SdoClient):
     """canopen's SDO client that takes only the answer to its own request.
 
-    Every client of a node shares the node's one SDO channel (0x600 + id / 0x580 + id): another tool
-    talking to the same drive -- a second tuner reading whether a session is open, an observer -- gets
-    its answers there too, and canopen takes the first frame on the channel as the answer. This client
-    skips frames that cannot be the answer: another command specifier, or an initiate answer or abort
-    that names another object than the transfer's. So a second tuner's reads (and the abort of its
-    refused write) neither fail nor mislead the session that holds the drive.
+    Every client of a node shares the node's one SDO channel (``COB_SDO_RX`` / ``COB_SDO_TX`` + id):
+    another tool talking to the same drive -- a second tuner reading whether a session is open, an
+    observer -- gets its answers there too, and canopen takes the first frame on the channel as the
+    answer. This client skips frames that cannot be the answer: another command specifier, or an
+    initiate answer or abort that names another object than the transfer's. So a second tuner's reads
+    (and the abort of its refused write) neither fail nor mislead the session that holds the drive.
     """
 
     def __init__(self, rx_cobid: int, tx_cobid: int, od) -> None:
@@ -119,14 +121,15 @@ class MatchingSdoClient(SdoClient):
 
 
 class _HeartbeatIds(can.Listener):
-    """The node ids whose heartbeat (11-bit 0x701..0x77F, 1 byte) is heard."""
+    """The node ids whose heartbeat (11-bit ``COB_HEARTBEAT`` + 1..127, 1 byte) is heard."""
 
     def __init__(self) -> None:
         self.ids: set[int] = set()
 
     def on_message_received(self, msg: can.Message) -> None:
-        if not msg.is_extended_id and 0x701 <= msg.arbitration_id <= 0x77F and len(msg.data) == 1:
-            self.ids.add(msg.arbitration_id - 0x700)
+        node = msg.arbitration_id - bus.COB_HEARTBEAT
+        if not msg.is_extended_id and 1 <= node <= 127 and len(msg.data) == 1:
+            self.ids.add(node)
 
 
 def choose_host_id(
@@ -191,14 +194,23 @@ class DriveClient:
         self.node_id = node_id
         self.host_node_id = host_node_id
         self.node = canopen.BaseNode402(node_id, str(eds))
-        sdo = MatchingSdoClient(0x600 + node_id, 0x580 + node_id, self.node.object_dictionary)
+        sdo = MatchingSdoClient(
+            bus.COB_SDO_RX + node_id, bus.COB_SDO_TX + node_id, self.node.object_dictionary
+        )
         self.node.sdo, self.node.sdo_channels = sdo, [sdo]
         # a busy bus (the 4 kHz stream) can queue an SDO answer behind many frames on a slow host
         sdo.RESPONSE_TIMEOUT = SDO_RESPONSE_TIMEOUT_S
         network.add_node(self.node)
         self._heartbeat_task = None
         self._seen = threading.Event()
-        network.subscribe(0x700 + node_id, self._on_heartbeat)
+        network.subscribe(bus.COB_HEARTBEAT + node_id, self._on_heartbeat)
+
+    def _object(self, address: ObjectAddress) -> canopen.sdo.base.Variable:
+        """The SDO variable at `address` (a standard or session object of ``contract.bus``)."""
+        variable = self.node.sdo.get_variable(address.index, address.subindex)
+        if variable is None:
+            raise DriveError(f"the EDS has no object 0x{address.index:04X} sub {address.subindex}")
+        return variable
 
     # ------------------------------------------------------------------ presence
     def _on_heartbeat(self, can_id: int, data: bytes, timestamp: float) -> None:
@@ -209,7 +221,7 @@ class DriveClient:
         if self._seen.wait(timeout_s):
             return
         try:
-            self.node.sdo[0x1000].raw  # noqa: B018 - a node without heartbeat still answers SDO
+            self._object(bus.DEVICE_TYPE).raw  # noqa: B018 - a node without heartbeat still answers SDO
         except (canopen.SdoCommunicationError, canopen.SdoAbortedError):
             raise DriveError(
                 f"no node {self.node_id} on the bus: no boot-up or heartbeat within {timeout_s:g} s "
@@ -218,21 +230,24 @@ class DriveClient:
 
     def identity(self) -> dict[str, object]:
         """Device type, name, software version and the identity object."""
-        sdo = self.node.sdo
+        read = self._read
         return {
-            "device_type": int(sdo[0x1000].raw),
-            "device_name": str(sdo[0x1008].raw),
-            "software_version": str(sdo[0x100A].raw),
-            "vendor_id": int(sdo[0x1018][1].raw),
-            "product_code": int(sdo[0x1018][2].raw),
-            "revision": int(sdo[0x1018][3].raw),
-            "serial": int(sdo[0x1018][4].raw),
+            "device_type": int(read(bus.DEVICE_TYPE)),
+            "device_name": str(read(bus.MANUFACTURER_DEVICE_NAME)),
+            "software_version": str(read(bus.MANUFACTURER_SOFTWARE_VERSION)),
+            "vendor_id": int(read(bus.IDENTITY_VENDOR_ID)),
+            "product_code": int(read(bus.IDENTITY_PRODUCT_CODE)),
+            "revision": int(read(bus.IDENTITY_REVISION)),
+            "serial": int(read(bus.IDENTITY_SERIAL)),
         }
+
+    def _read(self, address: ObjectAddress) -> object:
+        return self._object(address).raw
 
     def check_device_type(self) -> None:
         """Raise DriveError unless the node is a CiA 402 servo drive (0x1000, one expedited read)."""
-        device_type = int(self.node.sdo[0x1000].raw)
-        if device_type != CIA402_SERVO_DEVICE_TYPE:
+        device_type = int(self._read(bus.DEVICE_TYPE))
+        if device_type != bus.DEVICE_TYPE_CIA402_SERVO:
             raise DriveError(
                 f"node {self.node_id} is not a CiA 402 servo drive (device type 0x{device_type:08X})"
             )
@@ -254,7 +269,7 @@ class DriveClient:
                 # a full queue, a closing bus, any failure of one send: the next beat tries again (this
                 # thread ends only with the host, or the drive's watchdog would act on a live host)
                 with contextlib.suppress(Exception):
-                    self.network.send_message(0x700 + host_id, [5])
+                    self.network.send_message(bus.COB_HEARTBEAT + host_id, [_HEARTBEAT_OPERATIONAL])
                 if stop.wait(period_s):
                     return
 
@@ -278,22 +293,25 @@ class DriveClient:
     def arm_watchdog(self, timeout_ms: int) -> None:
         """Make the drive watch the host's heartbeat (0x1016): silence for `timeout_ms` disables it."""
         host_id = self.ensure_host_id()
-        value = (host_id << 16) | int(timeout_ms)
-        self._write_refusable(0x1016, 1, value, f"arming the watchdog (0x1016) on host 0x{host_id:02X}")
+        value = bus.consumer_heartbeat_entry(host_id, int(timeout_ms))
+        self._write_refusable(
+            bus.CONSUMER_HEARTBEAT_TIME, value, f"arming the watchdog (0x1016) on host 0x{host_id:02X}"
+        )
 
     def disarm_watchdog(self) -> None:
-        self._write_refusable(0x1016, 1, 0, "disarming the watchdog (0x1016)")
+        self._write_refusable(bus.CONSUMER_HEARTBEAT_TIME, 0, "disarming the watchdog (0x1016)")
 
-    def _write_refusable(self, index: int, subindex: int, value: int, what: str) -> None:
+    def _write_refusable(self, address: ObjectAddress, value: int, what: str) -> None:
         """Write an object; a refusal raises DriveError with the drive's reason (0x2130 sub 4).
 
         The watchdog and session objects are refused while another host's session is open: the reason
         then comes from the owner (0x2100 sub 3, one frame), not the last-error text, whose segmented
         upload on the shared SDO channel would break a transfer of the session's owner."""
         try:
-            self.node.sdo[index][subindex].raw = value
+            self._object(address).raw = value
         except canopen.SdoAbortedError as error:
-            owner = self.session_owner() if index in (0x1016, 0x2100) and error.code == 0x0800_0022 else None
+            guarded = address.index in _SESSION_GUARDED and error.code == ABORT_APPLICATION_DEVICE_STATE
+            owner = self.session_owner() if guarded else None
             reason = f"a commissioning session of host 0x{owner:02X} is open" if owner else self.last_error()
             raise DriveError(f"the drive refused {what}: {reason} ({error})") from None
 
@@ -336,7 +354,7 @@ class DriveClient:
         names = []
         for index in self.node.object_dictionary:
             obj = self.node.object_dictionary[index]
-            if index in PARAMETER_INDICES and isinstance(obj, ODRecord):
+            if index in bus.PARAMETER_INDICES and isinstance(obj, ODRecord):
                 names += [f"{obj.name}.{sub.name}" for sub in obj.values() if sub.subindex and sub.writable]
         return names
 
@@ -352,33 +370,37 @@ class DriveClient:
 
     def save(self) -> None:
         """Store the parameters in the drive (0x1010 "save"); a refusal names the drive's reason."""
-        self._write_refusable(0x1010, 1, SIGNATURE_SAVE, "storing the parameters (0x1010)")
+        self._write_refusable(bus.STORE_PARAMETERS, bus.STORE_SIGNATURE, "storing the parameters (0x1010)")
 
     def restore_defaults(self) -> None:
         """Restore the factory defaults (0x1011 "load")."""
-        self.node.sdo[0x1011][1].raw = SIGNATURE_LOAD
+        self._object(bus.RESTORE_DEFAULT_PARAMETERS).raw = bus.RESTORE_SIGNATURE
 
     # ------------------------------------------------------------------ session
     def open_session(self) -> None:
         """Open the commissioning session (the drive snapshots its parameters; its owner is the
         watchdog's producer, this host)."""
-        self._write_refusable(0x2100, 1, 1, "opening the commissioning session (0x2100)")
+        self._write_refusable(
+            bus.SESSION_COMMAND, bus.SESSION_CMD_OPEN, "opening the commissioning session (0x2100)"
+        )
 
     def commit_session(self) -> None:
-        self.node.sdo["session"]["command"].raw = 2
+        self._object(bus.SESSION_COMMAND).raw = bus.SESSION_CMD_COMMIT
 
     def abort_session(self) -> None:
         """The drive restores the parameters it had when the session opened."""
-        self.node.sdo["session"]["command"].raw = 3
+        self._object(bus.SESSION_COMMAND).raw = bus.SESSION_CMD_ABORT
 
     def session_open(self) -> bool:
-        return bool(self.node.sdo["session"]["state"].raw)
+        return int(self._read(bus.SESSION_STATE)) == bus.SESSION_OPEN
 
     def session_owner(self) -> int | None:
         """The host node id that holds the open session (0x2100 sub 3; 0 when closed); None for a drive
         without the object."""
         try:
-            return int.from_bytes(self.node.sdo.upload(0x2100, 3)[:1], "little")
+            return int.from_bytes(
+                self.node.sdo.upload(bus.SESSION_OWNER.index, bus.SESSION_OWNER.subindex)[:1], "little"
+            )
         except canopen.SdoAbortedError:
             return None
 
@@ -393,18 +415,17 @@ class DriveClient:
     def status(self, with_text: bool = True) -> DriveState:
         """State, faults, tick and (`with_text`) the last-error text, a segmented upload: a tuner that
         does not hold the session yet reads without it."""
-        sdo = self.node.sdo
-        bits = int(sdo["drive_status"]["faults"].raw)
+        bits = int(self._read(bus.DRIVE_STATUS_FAULTS))
         return DriveState(
-            state=DRIVE_STATES[int(sdo["drive_status"]["state"].raw)],
-            faults=tuple(name for bit, name in FAULT_BITS.items() if bits & bit),
-            tick=int(sdo["drive_status"]["tick"].raw),
-            last_error=str(sdo["drive_status"]["last_error"].raw) if with_text else "",
+            state=bus.DRIVE_STATE_NAMES[int(self._read(bus.DRIVE_STATUS_STATE))],
+            faults=tuple(name for bit, name in bus.FAULT_NAMES.items() if bits & bit),
+            tick=int(self._read(bus.DRIVE_STATUS_TICK)),
+            last_error=str(self._read(bus.DRIVE_STATUS_LAST_ERROR)) if with_text else "",
         )
 
     def last_error(self) -> str:
         try:
-            return str(self.node.sdo["drive_status"]["last_error"].raw)
+            return str(self._read(bus.DRIVE_STATUS_LAST_ERROR))
         except (canopen.SdoCommunicationError, canopen.SdoAbortedError):
             return "no answer"
 
@@ -413,20 +434,18 @@ class DriveClient:
 
     def enable(self) -> None:
         """CiA 402 to OPERATION ENABLED (profile velocity mode)."""
-        self.node.sdo[0x6060].raw = 3
-        self._controlword_path([0x06, 0x07, 0x0F])
+        self._object(bus.MODES_OF_OPERATION).raw = bus.MODE_PROFILE_VELOCITY
+        self._controlword_path([bus.CW_SHUTDOWN, bus.CW_SWITCH_ON, bus.CW_ENABLE_OPERATION])
         if self.status().state != "enabled":
             raise DriveError(f"the drive did not enable: {self.status()}")
 
     def disable(self) -> None:
         """CiA 402 to SWITCH ON DISABLED (power stage off)."""
-        self.node.sdo[0x6040].raw = 0x00
+        self._object(bus.CONTROLWORD).raw = bus.CW_DISABLE_VOLTAGE
 
     def reset_fault(self) -> None:
         """The CiA 402 fault reset: controlword bit 7 rising (0x00, then 0x80); the drive stays disabled."""
-        self.node.sdo[0x6040].raw = 0x00
-        self.node.sdo[0x6040].raw = 0x80
-        self.node.sdo[0x6040].raw = 0x00
+        self._controlword_path([bus.CW_DISABLE_VOLTAGE, bus.CW_FAULT_RESET, bus.CW_DISABLE_VOLTAGE])
 
     def clear_faults(self) -> DriveState:
         """The fault reset, then the drive's state read back."""
@@ -435,42 +454,51 @@ class DriveClient:
 
     def error_code(self) -> int:
         """The CiA 402 error code (0x603F; 0 when there is none)."""
-        return int(self.node.sdo[0x603F].raw)
+        return int(self._read(bus.ERROR_CODE))
 
     def _controlword_path(self, words: list[int]) -> None:
+        controlword = self._object(bus.CONTROLWORD)
         for word in words:
-            self.node.sdo[0x6040].raw = word
+            controlword.raw = word
 
     def set_velocity(self, velocity_rad_s: float) -> float:
         """Target velocity (0x60FF, S300 units on the bus); returns the velocity commanded, rad/s."""
         units = velocity_to_bus(velocity_rad_s)
-        self.node.sdo[0x60FF].raw = units
+        self._object(bus.TARGET_VELOCITY).raw = units
         return velocity_from_bus(units)
+
+    def velocity_actual(self) -> float:
+        """The drive's velocity actual value (0x606C), rad/s."""
+        return velocity_from_bus(int(self._read(bus.VELOCITY_ACTUAL_VALUE)))
 
     def start_excitation(self) -> int:
         """Start the configured excitation; returns the tick of its first sample."""
         try:
-            self.node.sdo["excitation_control"]["command"].raw = 1
+            self._object(bus.EXCITATION_COMMAND).raw = 1  # start
         except canopen.SdoAbortedError as error:
             raise DriveError(f"the drive refused the excitation: {self.last_error()} ({error})") from None
-        return int(self.node.sdo["excitation_control"]["start_tick"].raw)
+        return int(self._read(bus.EXCITATION_START_TICK))
 
     def stop_excitation(self) -> None:
-        self.node.sdo["excitation_control"]["command"].raw = 0
+        self._object(bus.EXCITATION_COMMAND).raw = 0
 
     def excitation_running(self) -> bool:
-        return bool(self.node.sdo["excitation_control"]["running"].raw)
+        return bool(self._read(bus.EXCITATION_RUNNING))
 
     def excitation_end_reason(self) -> str:
-        return EXCITATION_END_REASONS[int(self.node.sdo["excitation_control"]["end_reason"].raw)]
+        return bus.EXCITATION_END_NAMES[int(self._read(bus.EXCITATION_END_REASON))]
 
     def configure_stream(self, enabled: bool, decimation: int = 1) -> None:
-        self.node.sdo["stream"]["decimation"].raw = decimation
-        self.node.sdo["stream"]["enable"].raw = int(enabled)
+        self._object(bus.STREAM_DECIMATION).raw = decimation
+        self._object(bus.STREAM_ENABLE).raw = int(enabled)
+
+    def stream_start_tick(self) -> int:
+        """The tick of the stream's first sample since it was enabled (0x2120 sub 6)."""
+        return int(self._read(bus.STREAM_START_TICK))
 
     def close(self) -> None:
         self.stop_heartbeat()
-        self.network.unsubscribe(0x700 + self.node_id, self._on_heartbeat)
+        self.network.unsubscribe(bus.COB_HEARTBEAT + self.node_id, self._on_heartbeat)
         self.network.nodes.pop(self.node_id, None)
 
 

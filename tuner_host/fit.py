@@ -18,9 +18,11 @@ import numpy as np
 from scipy.optimize import least_squares
 from scipy.signal import find_peaks
 
-from drive_emulator.filters import FilterSpec
-from drive_emulator.model import filter_chain_response, loop_metrics, pi_response, plant_response
-from drive_emulator.plant import Plant, plant_from_dict
+from drive_emulator.contract.filters import FilterSpec
+from drive_emulator.contract.model import filter_chain_response, pi_response, plant_response
+from drive_emulator.contract.plant import Plant, plant_from_dict
+
+from .metrics import clear_bandwidth_bin, loop_metrics
 
 __all__ = [
     "FilterChoice",
@@ -122,7 +124,7 @@ def motor_only_response(motor: MotorData, f_hz: np.ndarray) -> np.ndarray:
     """G of the bare motor with this drive, (rad/s)/A, at `f_hz` (Hz).
 
     A rigid body with the drive's delays, current loop and back-EMF: the analytic
-    ``drive_emulator.model.plant_response`` of :meth:`MotorData.rigid_plant`.
+    ``drive_emulator.contract.model.plant_response`` of :meth:`MotorData.rigid_plant`.
     """
     return plant_response(motor.rigid_plant(), np.asarray(f_hz, dtype=float))
 
@@ -328,13 +330,6 @@ DesignFn = Callable[..., object]
 ``.L`` and ``.predicted.bandwidth_hz`` (e.g. ``tuner_host.pi_design.design_pi``)."""
 
 
-def _clear_bandwidth(f_hz: np.ndarray, L: np.ndarray, level_db: float = -2.5) -> float:
-    """Lowest frequency where |T| falls below `level_db` (clearance from the -3 dB grazing pitfall)."""
-    t_db = 20 * np.log10(np.abs(L / (1 + L)))
-    below = np.flatnonzero((t_db[:-1] >= level_db) & (t_db[1:] < level_db))
-    return float(f_hz[below[0] + 1]) if below.size else float("nan")
-
-
 def resonance_peaks(
     f_hz: np.ndarray,
     G: np.ndarray,
@@ -414,7 +409,7 @@ def propose_hf_filter(
     loop_db = 20 * np.log10(np.abs(np.interp(f_peaks, f_hz, np.abs(base.L))))
     relevant = np.flatnonzero(above & (loop_db > _RELEVANT_LOOP_DB))
     candidates_hz = f_peaks[relevant[np.argsort(prominence[relevant])[::-1][:_MAX_CANDIDATES]]]
-    best_bw, best = _clear_bandwidth(f_hz, base.L), None
+    best_bw, best = clear_bandwidth_bin(f_hz, base.L), None
     for fk in candidates_hz:
         trials = []
         if fk <= _F_BOUNDS_HZ[1]:
@@ -422,7 +417,7 @@ def propose_hf_filter(
         trials.append(FilterSpec(type="lowpass2", fP=float(min(0.8 * fk, _F_BOUNDS_HZ[1])), DP=0.7))
         for spec in trials:
             d = design((*filters, spec))
-            bw = _clear_bandwidth(f_hz, d.L)
+            bw = clear_bandwidth_bin(f_hz, d.L)
             if not (bw > 1.05 * best_bw) or not _robust(f_hz, G, d, spec, filters):
                 continue
             best_bw, best = bw, spec

@@ -14,8 +14,8 @@ from dataclasses import dataclass
 
 import numpy as np
 
-from drive_emulator.excitation import ExcitationSpec, excitation_sequence
-from drive_emulator.timing import TS_V
+from drive_emulator.contract.excitation import ExcitationSpec, excitation_sequence
+from drive_emulator.contract.timing import TS_V
 
 __all__ = ["LoopMeasurement", "estimate_loop", "naive_open_loop", "regenerate_excitation"]
 

@@ -33,7 +33,7 @@ from .stability import integrators, nyquist
 
 __all__ = ["InertiaEstimate", "estimate_inertia", "inertia_design", "stiffness_step"]
 
-STEP_DB = 1.0  # one "stiffness" step of the guard and of a verification back-off
+STEP_DB = 1.0  # one "stiffness" step: of the stability guard and of a failed verification (back_off)
 _FLAT_DB, _FLAT_DEG = 0.5, 5.0
 _MAX_GUARD_STEPS = 60
 

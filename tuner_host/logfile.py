@@ -763,15 +763,19 @@ def parse_candump_lines(lines: Iterable[str], path: str = "<lines>") -> CanLog:
     it = iter(lines)
 
     def blocks() -> Iterator[str]:
+        terminated_seen = False  # an item so far ended with "\n" (in this batch or an earlier one)
         batch = list(islice(it, _BLOCK_LINES))
         while batch:
             following = list(islice(it, _BLOCK_LINES))
             text = "".join(batch)
             if text.count("\n") != len(batch) or not text.endswith("\n"):
                 text = "\n".join([x.rstrip("\r\n") for x in batch])
+                terminated_seen = terminated_seen or any(x.endswith("\n") for x in batch)
                 # only the input's last item may stay unterminated, and only after terminated ones
-                if following or batch[-1].endswith("\n") or not any(x.endswith("\n") for x in batch):
+                if following or batch[-1].endswith("\n") or not terminated_seen:
                     text += "\n"
+            else:
+                terminated_seen = True
             yield text
             batch = following
 

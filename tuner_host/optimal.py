@@ -29,29 +29,20 @@ from dataclasses import dataclass, field
 import numpy as np
 from scipy.optimize import minimize
 
-from drive_emulator.filters import FilterSpec
+from drive_emulator.contract.filters import FilterSpec
+from drive_emulator.contract.timing import TS_V
 
 from .fit import LeadFit, resonance_peaks
-from .pi_design import PIDesign, design_pi, peak_db, rescaled
+from .metrics import clear_bandwidth, peak_db
+from .pi_design import PIDesign, design_pi, rescaled
+from .report_json import OptimiserRow, filter_json
 from .robustness import PlantVariant, Robustness, assess
 from .stability import nyquist
 
 __all__ = ["OptimalResult", "optimise", "robust_design"]
 
-CLEAR_LEVEL_DB = -2.5
 _F_LO, _F_HI = 1.0, 1800.0
 _MAX_EVALUATIONS = 25  # per chain; each is one PI design (~15 ms on the search grid)
-
-
-def clear_bandwidth(f_hz: np.ndarray, L: np.ndarray, level_db: float = CLEAR_LEVEL_DB) -> float:
-    """Lowest frequency where |T| falls below `level_db`, Hz (linear interpolation in dB); 0 if never."""
-    t_db = 20 * np.log10(np.abs(L / (1 + L)))
-    below = np.flatnonzero((t_db[:-1] >= level_db) & (t_db[1:] < level_db))
-    if not below.size:
-        return 0.0
-    i = below[0]
-    share = (t_db[i] - level_db) / (t_db[i] - t_db[i + 1])
-    return float(f_hz[i] + share * (f_hz[i + 1] - f_hz[i]))
 
 
 @dataclass(frozen=True)
@@ -170,7 +161,7 @@ def _chains(
         lag_x = None
     lag_fz = math.exp(lag_x[0]) if lag_x else 0.0
     high = [f for f in resonances if f > 1.5 * lag_fz] or resonances
-    f_res = high[0] if high else 0.8 / (2 * 2.5e-4)
+    f_res = high[0] if high else 0.8 / (2 * TS_V)  # 0.8 of the Nyquist frequency
     notch_x = [math.log(min(f_res, _F_HI)), 0.1, 0.5]
     lowpass_x = [math.log(min(0.8 * f_res, _F_HI)), 0.7]
     alone = [
@@ -315,9 +306,7 @@ def optimise(
     return OptimalResult(best, paper_candidate, tried)
 
 
-def _row(candidate: Candidate, evaluations: int) -> dict:
-    from .procedure import filter_json
-
+def _row(candidate: Candidate, evaluations: int) -> OptimiserRow:
     return {
         "chain": candidate.chain,
         "filters": [filter_json(s) for s in candidate.design.filters],

@@ -16,11 +16,13 @@ from dataclasses import dataclass
 
 import numpy as np
 
-from drive_emulator.filters import FilterSpec
-from drive_emulator.model import LoopMetrics, filter_chain_response, loop_metrics, pi_response
-from drive_emulator.timing import TS_V
+from drive_emulator.contract.filters import FilterSpec
+from drive_emulator.contract.model import filter_chain_response, pi_response
+from drive_emulator.contract.timing import TS_V
 
-__all__ = ["PIDesign", "design_pi", "peak_db", "predict", "rescaled"]
+from .metrics import LoopMetrics, loop_metrics, peak_db
+
+__all__ = ["PIDesign", "design_pi", "predict", "rescaled"]
 
 _TOL_DB = 1e-4  # bisection target accuracy on the peaking, dB (well inside the 1e-3 dB promise)
 
@@ -93,15 +95,7 @@ def rescaled(
     return PIDesign(kp, tn, design.filters, L, metrics, design.kp_only)
 
 
-def peak_db(L: np.ndarray, mask: np.ndarray | None = None) -> float:
-    """max |L / (1 + L)| in dB over `mask` (all bins if None); -inf if the mask is empty."""
-    L = np.asarray(L) if mask is None else np.asarray(L)[mask]
-    if L.size == 0:
-        return -math.inf
-    return float(20 * np.log10(np.max(np.abs(L / (1 + L)))))
-
-
-def _first_crossing(
+def _first_exceedance(
     fn, lo: float, hi: float, ratio: float, limit: float, rel_tol: float = 1e-7
 ) -> tuple[float, float] | None:
     """Scan x = lo, lo ratio, ... up to hi for the first x with fn(x) > limit; bisect (in log x) to it.
@@ -206,7 +200,7 @@ def design_pi(
 
     # Step 1: P only, upward from a gain where |L| << 1 above the lowest bins.
     kp0 = 1e-3 / float(np.max(np.abs(fg_ok[fg_ok.size // 8 :]) if fg_ok.size > 8 else np.abs(fg_ok)))
-    bracket = _first_crossing(lambda kp: peak_db(loop(kp, 0.0)), kp0, kp0 * 1e8, 1.02, mp - _TOL_DB)
+    bracket = _first_exceedance(lambda kp: peak_db(loop(kp, 0.0)), kp0, kp0 * 1e8, 1.02, mp - _TOL_DB)
     if bracket is None:
         raise ValueError("max |T| never reaches the peaking limit: the measured G looks unbounded")
     kp1 = bracket[0]
@@ -224,7 +218,7 @@ def design_pi(
         if upper_peak(kp, ki_min) > mp - _TOL_DB:
             return 0.0
         # ki to 1e-4: its lower end is kept, so the coarser bracket only errs on the safe side
-        br = _first_crossing(lambda ki: upper_peak(kp, ki), ki_min, ki_max, 1.1, mp - _TOL_DB, 1e-4)
+        br = _first_exceedance(lambda ki: upper_peak(kp, ki), ki_min, ki_max, 1.1, mp - _TOL_DB, 1e-4)
         return ki_max if br is None else br[0]
 
     def overall(kp: float) -> tuple[float, float]:

@@ -13,11 +13,10 @@ from dataclasses import dataclass, field
 
 import numpy as np
 
-from drive_emulator.excitation import ExcitationSpec, excited_bins
-from drive_emulator.filters import FIELDS_USED, FILTER_FIELDS, FilterSpec
-from drive_emulator.model import LoopMetrics, loop_metrics
-from drive_emulator.response import step_metrics
-from drive_emulator.timing import TS_V
+from drive_emulator.contract.bus import N_FILTER_SLOTS
+from drive_emulator.contract.excitation import ExcitationSpec, excited_bins
+from drive_emulator.contract.filters import FILTER_FIELDS, FilterSpec
+from drive_emulator.contract.timing import TS_V
 
 from .capture import decode_capture
 from .fit import (
@@ -31,18 +30,17 @@ from .fit import (
     propose_hf_filter,
 )
 from .frf import LoopMeasurement, estimate_loop, regenerate_excitation
-from .inertia import estimate_inertia, inertia_design, stiffness_step
+from .inertia import estimate_inertia, inertia_design
+from .metrics import LoopMetrics, step_metrics
 from .optimal import optimise
-from .pi_design import PIDesign, design_pi, predict, rescaled
+from .pi_design import PIDesign, design_pi, predict
+from .report_json import Coherence, StepRecord, Strategy, filter_json
 from .robustness import PlantVariant, assess, plant_variants
 from .stability import nyquist
 
-N_FILTER_SLOTS = 4
 STRATEGIES = ("paper", "optimal", "inertia")
 """``paper``: the paper's sequential procedure; ``optimal``: filters and PI jointly, robust to +-20 %
 load inertia and stiffness; ``inertia``: total inertia and a rigid-body rule, no filters."""
-MAX_PEAKING_EXCESS_DB = 0.5  # verified peaking above the target by more than this: back off
-BACK_OFF_DB = 1.0  # Kp step of a back-off
 
 
 @dataclass(frozen=True)
@@ -168,7 +166,7 @@ class TuningPlan:
     paper: PIDesign | None = None
     variants: tuple[PlantVariant, ...] = ()
     notes: tuple[str, ...] = ()
-    details: dict = field(default_factory=dict)
+    details: Strategy = field(default_factory=dict)
 
 
 def plan_tuning(
@@ -207,7 +205,7 @@ def plan_tuning(
     )
     variants = plant_variants(f, G, motor, lead, coherence)
     notes: list[str] = []
-    details: dict = {"strategy": strategy}
+    details: Strategy = {"strategy": strategy}
     if strategy == "paper":
         result = paper
     elif strategy == "inertia":
@@ -299,7 +297,7 @@ COHERENCE_BAND_HZ = (10.0, 1000.0)
 LOW_COHERENCE = 0.9
 
 
-def coherence_summary(measurement: LoopMeasurement, velocity_offset: float = 0.0) -> dict:
+def coherence_summary(measurement: LoopMeasurement, velocity_offset: float = 0.0) -> Coherence:
     """The coherence over 10..1000 Hz, and what it says.
 
     With the periodic PRBS the coherence measures how alike the periods are: noise and responses that
@@ -376,32 +374,10 @@ def nonlinearity_check(
     return summary
 
 
-@dataclass(frozen=True)
-class Verdict:
-    accepted: bool
-    metrics: LoopMetrics
-    message: str
+STEP_SETTLE_S = 0.5  # s: the window of a verification step read from the stream
 
 
-def judge_verification(measurement: LoopMeasurement, peaking_db: float, integrators: int) -> Verdict:
-    """The measured loop keeps the target (within 0.5 dB) and is stable (`integrators`: 2 with the
-    PI's integral on, else 1)?"""
-    metrics = loop_metrics(measurement.freq_hz, measurement.L)
-    stable = looks_stable(measurement.freq_hz, measurement.L, metrics, integrators)
-    accepted = stable and metrics.peaking_db - peaking_db <= MAX_PEAKING_EXCESS_DB
-    message = f"peaking {metrics.peaking_db:.2f} dB" + ("" if stable else " and the loop looks unstable")
-    return Verdict(accepted, metrics, message)
-
-
-def back_off(plan: TuningPlan, result: PIDesign) -> PIDesign:
-    """Kp lower by 1 dB, the rest kept, predicted again on the measured G (the ``inertia`` strategy
-    lowers its stiffness: Kp down and Tn up by 1 dB)."""
-    if plan.strategy == "inertia":
-        return stiffness_step(result, plan.freq_hz, plan.G)
-    return rescaled(result, plan.freq_hz, plan.G, 10 ** (-BACK_OFF_DB / 20))
-
-
-def step_from_frames(frames: np.ndarray, stream_start: int, size: float, settle_ticks: int) -> dict:
+def step_from_frames(frames: np.ndarray, stream_start: int, size: float, settle_ticks: int) -> StepRecord:
     """Step-response figures from the stream of a velocity step of `size` rad/s."""
     decoded = decode_capture(frames, stream_start)
     r = decoded.a + decoded.b  # e + v = r
@@ -419,105 +395,3 @@ def step_from_frames(frames: np.ndarray, stream_start: int, size: float, settle_
         "curve": {"t_s": t.tolist(), "v": decoded.b[window].tolist(), "r": r[window].tolist()},
         "ticks": int(decoded.tick[-1] - decoded.tick[0]) + 1,
     }
-
-
-# ---------------------------------------------------------------------------------------------- report
-REPORT_SCHEMA = "servo-tune.report/1"
-STEP_SETTLE_S = 0.5
-
-
-def complex_json(z: np.ndarray) -> dict:
-    return {"re": np.real(z).tolist(), "im": np.imag(z).tolist()}
-
-
-def filter_json(spec: FilterSpec) -> dict:
-    """A filter as report.json shows it: its type and the fields that type uses."""
-    return {"type": spec.type, **{name: float(getattr(spec, name)) for name in FIELDS_USED[spec.type]}}
-
-
-def build_report_skeleton(
-    *,
-    node_id: int,
-    plant: str | None,
-    identity: dict,
-    peaking_db: float,
-    motor: MotorData,
-    backup: dict,
-    measurement: LoopMeasurement,
-    capture: Capture,
-    kp: float,
-    velocity_offset: float,
-    plan: TuningPlan,
-) -> dict:
-    """report.json up to the result: target, before, measurement, plant FRF, fit, curves."""
-    f = measurement.freq_hz
-    lead = plan.lead
-    spec = capture.spec
-    return {
-        "schema": REPORT_SCHEMA,
-        "node_id": node_id,
-        "plant": plant,
-        "identity": identity,
-        "target": {"peaking_db": peaking_db},
-        "before": {"params": backup, "metrics": plan.before.as_dict()},
-        "measurement": {
-            "kp": kp,
-            "excitation": {
-                "kind": spec.kind,
-                "amplitude": spec.amplitude,
-                "prbs_bits": spec.prbs_bits,
-                "prbs_divider": spec.prbs_divider,
-                "injection": "velocity",
-                "velocity_offset": velocity_offset,
-            },
-            "samples": int(capture.tick.size),
-            "lost_samples": int(capture.lost),
-            "duration_s": float(capture.expected * TS_V),
-            "periods_used": measurement.periods_used,
-            "freq_hz": f.tolist(),
-            "L": complex_json(measurement.L),
-            "coherence": measurement.coherence.tolist(),
-        },
-        "plant_frf": {"freq_hz": f.tolist(), "G": complex_json(plan.G)},
-        "fit": {
-            "lead": None
-            if lead is None
-            else {"fZ": lead.fZ, "fP": lead.fP, "DZ": lead.DZ, "DP": lead.DP, "dc_gain_db": lead.dc_gain_db},
-            "order": plan.choice.order,
-            "residual_db": None if lead is None else lead.residual_db,
-        },
-        "curves": {
-            "freq_hz": f.tolist(),
-            "before_L": complex_json(plan.before_L),
-            "gain_increase": {
-                "freq_hz": f.tolist(),
-                "H": complex_json(plan.H),
-                "fit": complex_json(lead.response(f)) if lead is not None else None,
-            },
-        },
-        "motor": motor.__dict__,
-        "strategy": plan.details,
-        "coherence": coherence_summary(measurement, velocity_offset),
-    }
-
-
-def set_report_result(
-    report: dict,
-    result: PIDesign,
-    verdict: Verdict | None = None,
-    measurement: LoopMeasurement | None = None,
-    step: dict | None = None,
-) -> None:
-    """The result, its prediction and (after a verification) what was measured."""
-    report["result"] = {"Kp": result.Kp, "Tn": result.Tn, "filters": [filter_json(s) for s in result.filters]}
-    report["predicted"] = result.predicted.as_dict()
-    report["curves"]["predicted_L"] = complex_json(result.L)
-    report["curves"]["predicted_T"] = complex_json(result.L / (1 + result.L))
-    if verdict is None or measurement is None or step is None:
-        report["verified"] = None
-        return
-    report["verified"] = {**verdict.metrics.as_dict(), "step": step["metrics"]}
-    report["curves"]["verified_L"] = complex_json(measurement.L)
-    report["curves"]["verified_T"] = complex_json(measurement.T)
-    report["curves"]["verified_freq_hz"] = measurement.freq_hz.tolist()
-    report["curves"]["step"] = step["curve"]

@@ -20,7 +20,9 @@ Damage is repaired where the log itself says how, and refused otherwise (``Repla
   followed by a repeat with the same settings was measured again live and is skipped; one that lost
   too much without a repeat is refused (the live session would have measured it again);
 * the design is checked against what the session wrote before each verification (Kp, Tn, filters as
-  the drive's REAL32), and the verdicts against what the session did next (back off, commit);
+  the drive's REAL32), and the verdicts against what the session did next (back off, commit): the
+  logged verifications go through the live session's own loop (``verification.VerificationLoop``), so
+  a session that verified again after an accepted verification or after its last attempt is refused;
 * a session without its commit or abort is incomplete and refused.
 
 The SDO decoding here is passive (it reads both directions of a transfer); the canopen library only
@@ -30,44 +32,41 @@ implements the active client and server ends.
 from __future__ import annotations
 
 import struct
-from collections.abc import Iterable, Iterator
+from collections.abc import Callable, Container, Iterable, Iterator
 from dataclasses import dataclass, field
 from pathlib import Path
 
 import canopen
 import numpy as np
 from canopen.objectdictionary import ODRecord, ODVariable
+from canopen.sdo.constants import REQUEST_DOWNLOAD
 
-from drive_emulator.excitation import ExcitationSpec
-from drive_emulator.filters import FILTER_FIELDS, FilterSpec
-from drive_emulator.object_dictionary import velocity_from_bus
-from drive_emulator.stream import COB_VELOCITY_STREAM, COUNTER_MODULO
-from drive_emulator.timing import TS_V
+from drive_emulator.contract import bus
+from drive_emulator.contract.bus import COB_VELOCITY_STREAM, ObjectAddress, velocity_from_bus
+from drive_emulator.contract.excitation import ExcitationSpec
+from drive_emulator.contract.filters import FILTER_FIELDS, FilterSpec
+from drive_emulator.contract.stream import COUNTER_MODULO
+from drive_emulator.contract.timing import TS_V
 
 from .capture import CounterProgression, _nearest_agreeing
-from .client import DEFAULT_EDS, PARAMETER_INDICES, _choices
+from .client import DEFAULT_EDS, _choices
 from .fit import MotorData
 from .pi_design import PIDesign
 from .procedure import (
     MEASUREMENT_RETRIES,
     STEP_SETTLE_S,
     Capture,
-    back_off,
-    build_report_skeleton,
     capture_from_frames,
+    coherence_summary,
     estimate,
-    judge_verification,
     lost_too_much,
     plan_tuning,
-    set_report_result,
     step_from_frames,
 )
-from .stability import integrators
+from .report_json import Report, build_report_skeleton, set_report_result
+from .verification import LimitHit, VerificationLoop
 
-SDO_REQUEST, SDO_RESPONSE = 0x600, 0x580
-SESSION_OPEN, SESSION_COMMIT, SESSION_ABORT = 1, 2, 3
-MANUFACTURER_INDICES = range(0x2000, 0x6000)
-STREAM_ENABLE = (0x2120, 1)
+MANUFACTURER_INDICES = range(0x2000, 0x6000)  # CiA 301's manufacturer-specific profile area
 MAX_WINDOW_FRAMES = 1 << 19
 """Stream frames kept of one measurement window (131 s at 4 kHz, 4 MiB): a session's longest
 measurement (14-bit PRBS, 5 periods, about 20 s) fits many times; a stream left on longer (a dead
@@ -75,8 +74,25 @@ host's) is not a measurement and is not kept."""
 MAX_PROBLEMS_KEPT = 20  # SDO problems kept per session for the messages (all are counted)
 # settings a repeated measurement has in common with the one it repeats
 _SETTING_PREFIXES = ("excitation.", "velocity_loop.", "filter")
-# function codes of a node's own CANopen frames (EMCY, TPDO1-4, RPDO1, SDO, heartbeat)
-_OWN_FUNCTIONS = np.array([0x1, 0x3, 0x4, 0x5, 0x7, 0x9, 0xB, 0xC, 0xE])
+# function codes (COB-ID bits 10..7) of a node's own CANopen frames
+_OWN_FUNCTIONS = np.array(
+    [
+        cob >> 7
+        for cob in (
+            bus.COB_EMCY,
+            bus.COB_TPDO1,
+            bus.COB_RPDO1,
+            bus.COB_VELOCITY_STREAM,
+            bus.COB_CURRENT_STREAM,
+            bus.COB_TPDO4,
+            bus.COB_SDO_TX,
+            bus.COB_SDO_RX,
+            bus.COB_HEARTBEAT,
+        )
+    ]
+)
+# the live session's own ending before its abort: target velocity 0, then disabled (``ended_as_dry_run``)
+_DRY_RUN_ENDING = [bus.TARGET_VELOCITY, bus.CONTROLWORD]
 
 
 class ReplayError(ValueError):
@@ -302,7 +318,7 @@ class ObjectNames:
         for index in self.od:
             obj = self.od[index]
             if isinstance(obj, ODVariable):
-                self._by_address[(index, 0)] = (f"0x{index:04X}", obj)
+                self._by_address[(index, 0)] = (_standard_name(ObjectAddress(index, 0)), obj)
             else:
                 for sub in obj.values():
                     # manufacturer records by their names (as the client calls them), standard ones by number
@@ -312,7 +328,7 @@ class ObjectNames:
         self._writable = {
             f"{self.od[index].name}.{sub.name}"
             for index in self.od
-            if index in PARAMETER_INDICES and isinstance(self.od[index], ODRecord)
+            if index in bus.PARAMETER_INDICES and isinstance(self.od[index], ODRecord)
             for sub in self.od[index].values()
             if sub.subindex and sub.writable
         }
@@ -378,7 +394,7 @@ class SessionLog:
     saved: bool = False
     host_id: int | None = None
     design_writes: int = 0  # gain and filter writes after the last PRBS measurement
-    last_writes: list[str] = field(default_factory=list)  # the objects of the last two writes
+    last_writes: list[ObjectAddress] = field(default_factory=list)  # the objects of the last two writes
     sdo_problems: list[tuple[int, str]] = field(default_factory=list)
     sdo_problem_count: int = 0
     sdo_duplicates: int = 0
@@ -388,7 +404,7 @@ class SessionLog:
     def ended_as_dry_run(self) -> bool:
         """The live session's own ending (target velocity 0, then disabled) came before the abort; a
         rollback disables without it, so a failure is never mistaken for a dry run."""
-        return self.last_writes == ["0x60FF", "0x6040"]
+        return self.last_writes == _DRY_RUN_ENDING
 
 
 class _NodeTracker:
@@ -429,7 +445,7 @@ class _NodeTracker:
             and self.window is None
             and (
                 started.kind == "write"
-                and (started.index, started.sub) == STREAM_ENABLE
+                and ObjectAddress(started.index, started.sub) == bus.STREAM_ENABLE
                 and started.data[:1] == b"\x01"
             )
         ):
@@ -481,6 +497,7 @@ class _NodeTracker:
                     )
             return
         name, value, raw = decoded
+        address = ObjectAddress(t.index, t.subindex)
         state, current, w = self.state, self.current, self.window
         if t.kind == "read" and t.ok:
             state[name] = value
@@ -491,33 +508,33 @@ class _NodeTracker:
                 if name == "velocity_loop.Kp" and current.kp_measure is None and "wrote_kp" in state:
                     current.kp_measure = float(value)
             if w is not None:
-                if name == "stream.start_tick":
+                if address == bus.STREAM_START_TICK:
                     w["stream_start"] = int(value)
-                elif name == "excitation_control.start_tick":
+                elif address == bus.EXCITATION_START_TICK:
                     w["start_tick"] = int(value)
-                elif name == "excitation_control.end_reason":
+                elif address == bus.EXCITATION_END_REASON:
                     w["end_reason"] = value
             return
-        if (t.index, t.subindex) == STREAM_ENABLE and w is not None and not w["confirmed"] and not t.ok:
+        if address == bus.STREAM_ENABLE and w is not None and not w["confirmed"] and not t.ok:
             self.window = None  # the drive refused the stream: the live session stopped there
             return
         if not (t.kind == "write" and t.ok):
             return
         state[name] = value
-        if name == "session.command":
-            if raw == SESSION_OPEN:
+        if address == bus.SESSION_COMMAND:
+            if raw == bus.SESSION_CMD_OPEN:
                 if current is not None:
                     self._cut(f"its commit or abort (the next session opens on line {t.line})")
                 self.current = SessionLog(self.node_id, line=t.line, host_id=self.host_id)
                 state.pop("wrote_kp", None)
-            elif current is not None and raw in (SESSION_COMMIT, SESSION_ABORT):
+            elif current is not None and raw in (bus.SESSION_CMD_COMMIT, bus.SESSION_CMD_ABORT):
                 current.outcome_command = int(raw)
                 self._end()
             return
         if current is not None:
-            current.last_writes = [*current.last_writes[-1:], name]
-        if name == "0x1016.1":
-            producer = int(raw) >> 16
+            current.last_writes = [*current.last_writes[-1:], address]
+        if address == bus.CONSUMER_HEARTBEAT_TIME:
+            producer, _ = bus.split_consumer_heartbeat_entry(int(raw))
             if producer:
                 self.host_id = producer
                 if current is not None:
@@ -528,15 +545,15 @@ class _NodeTracker:
             state["wrote_kp"] = True
         if name.startswith(("velocity_loop.", "filter")) and current.measurements:
             current.design_writes += 1
-        if name == "0x1010.1":
+        if address == bus.STORE_PARAMETERS:
             current.saved = True
-        if (t.index, t.subindex) == STREAM_ENABLE and w is not None:
+        if address == bus.STREAM_ENABLE and w is not None:
             if raw == 1 and not w["confirmed"]:
                 w["confirmed"] = True
                 w["settings"] = dict(state)
             elif raw == 0:
                 self._close_window(t)
-        elif name == "0x60FF" and w is not None and w["confirmed"] and w["target"] is None:
+        elif address == bus.TARGET_VELOCITY and w is not None and w["confirmed"] and w["target"] is None:
             w["target"] = velocity_from_bus(int(raw))
 
     def _close_window(self, t: Transfer) -> None:
@@ -618,8 +635,8 @@ class LogReplay:
         ids = np.asarray(frames.arbitration_id)
         usable = np.asarray(frames.valid) & (np.asarray(frames.dlc) == 8)
         sdo = usable & (
-            ((ids > SDO_RESPONSE) & (ids <= SDO_RESPONSE + 127))
-            | ((ids > SDO_REQUEST) & (ids <= SDO_REQUEST + 127))
+            ((ids > bus.COB_SDO_TX) & (ids <= bus.COB_SDO_TX + 127))
+            | ((ids > bus.COB_SDO_RX) & (ids <= bus.COB_SDO_RX + 127))
         )
         if self.node_id is not None:
             sdo &= (ids & 0x7F) == self.node_id
@@ -650,7 +667,8 @@ class LogReplay:
             if tracker is None:
                 tracker = self.trackers[node] = _NodeTracker(node, self.names)
             flush(tracker, row)
-            tracker.sdo(base + row, int(lines[row]), int(ids[row]) > SDO_REQUEST, data[row].tobytes())
+            request = int(ids[row]) > bus.COB_SDO_RX
+            tracker.sdo(base + row, int(lines[row]), request, data[row].tobytes())
         for tracker in self.trackers.values():
             flush(tracker, n)
         self.foreign_frames += self._foreign(frames)
@@ -659,6 +677,19 @@ class LogReplay:
             done += tracker.finished
             del tracker.finished[:]
         return done
+
+    def nothing_replayed(self) -> str:
+        """Why the frames fed so far gave no session to replay, in words."""
+        if not self.trackers:
+            return "no node answered an SDO request in the log: it holds no measurement"
+        broken = [
+            f"node {node}: {t.decoder.n_problems} SDO frames out of order or missing"
+            for node, t in sorted(self.trackers.items())
+            if t.decoder.n_problems
+        ]
+        return "the log holds no complete measurement of a tuning session" + (
+            f" ({'; '.join(broken)})" if broken else ""
+        )
 
     def finish(self) -> list[SessionLog]:
         """The end of the log: the sessions still open, incomplete."""
@@ -673,7 +704,7 @@ class LogReplay:
         ids = np.asarray(frames.arbitration_id)[np.asarray(frames.valid)]
         nodes = np.array(sorted(self.trackers), dtype=np.int64)
         own = (ids == 0) | (np.isin(ids & 0x7F, nodes) & np.isin(ids >> 7, _OWN_FUNCTIONS))
-        hosts = [0x700 + t.host_id for t in self.trackers.values() if t.host_id]
+        hosts = [bus.COB_HEARTBEAT + t.host_id for t in self.trackers.values() if t.host_id]
         if hosts:
             own |= np.isin(ids, hosts)
         return int(len(frames) - ids.size + np.count_nonzero(~own))
@@ -826,15 +857,25 @@ def _spec(settings: dict, line: int) -> ExcitationSpec:
         ) from None
 
 
+def _standard_name(address: ObjectAddress) -> str:
+    """A standard object's name in ``ObjectNames``: ``0x1000`` (a variable), ``0x1018.1`` (a sub)."""
+    return f"0x{address.index:04X}" + (f".{address.subindex}" if address.subindex else "")
+
+
 def _identity(reads: dict) -> dict:
+    """The identity the session read (``DriveClient.identity``), from the reads of the log."""
+
+    def read(address: ObjectAddress, default: object) -> object:
+        return reads.get(_standard_name(address), default)
+
     return {
-        "device_type": int(reads.get("0x1000", 0)),
-        "device_name": str(reads.get("0x1008", "")),
-        "software_version": str(reads.get("0x100A", "")),
-        "vendor_id": int(reads.get("0x1018.1", 0)),
-        "product_code": int(reads.get("0x1018.2", 0)),
-        "revision": int(reads.get("0x1018.3", 0)),
-        "serial": int(reads.get("0x1018.4", 0)),
+        "device_type": int(read(bus.DEVICE_TYPE, 0)),
+        "device_name": str(read(bus.MANUFACTURER_DEVICE_NAME, "")),
+        "software_version": str(read(bus.MANUFACTURER_SOFTWARE_VERSION, "")),
+        "vendor_id": int(read(bus.IDENTITY_VENDOR_ID, 0)),
+        "product_code": int(read(bus.IDENTITY_PRODUCT_CODE, 0)),
+        "revision": int(read(bus.IDENTITY_REVISION, 0)),
+        "serial": int(read(bus.IDENTITY_SERIAL, 0)),
     }
 
 
@@ -904,7 +945,11 @@ def _captures(session: SessionLog, prbs: list[Measurement], max_lost_share: floa
                 tries += 1
             share = f"{100 * c.lost / c.expected:.1f} %, more than {100 * max_lost_share:g} %"
             lost = f"{c.lost} of {c.expected} samples lost ({share})"
-            if tries > MEASUREMENT_RETRIES and k == len(out) - 1 and session.outcome_command == SESSION_ABORT:
+            if (
+                tries > MEASUREMENT_RETRIES
+                and k == len(out) - 1
+                and session.outcome_command == bus.SESSION_CMD_ABORT
+            ):
                 raise ReplayError(
                     f"node {node}: the measurement on line {m.line}: {lost} in {tries} tries; the session "
                     "gave up and was rolled back"
@@ -918,7 +963,7 @@ def _captures(session: SessionLog, prbs: list[Measurement], max_lost_share: floa
 
 def replay_session(
     session: SessionLog, peaking_db: float = 1.0, max_lost_share: float = 0.05, strategy: str = "paper"
-) -> dict:
+) -> Report:
     """Re-run a session's analysis from its log with the session's `strategy` and target (they do not
     travel over the bus); returns a report like the live one, or raises ``ReplayError`` saying why the
     log does not show the session as it ran (``NotATuningSession`` when it holds no tuning at all)."""
@@ -977,6 +1022,7 @@ def _replay(session: SessionLog, prbs: list[Measurement], peaking_db, max_lost_s
     motor = MotorData.from_parameters(session.reads)
     measurement = estimate(c_open)
     plan = plan_tuning(measurement, session.kp_measure, motor, peaking_db, session.backup, strategy)
+    velocity_offset = float(m_open.settings.get("excitation.velocity_offset", 0.0))
     report = build_report_skeleton(
         node_id=node,
         plant=None,
@@ -987,64 +1033,63 @@ def _replay(session: SessionLog, prbs: list[Measurement], peaking_db, max_lost_s
         measurement=measurement,
         capture=c_open,
         kp=session.kp_measure,
-        velocity_offset=float(m_open.settings.get("excitation.velocity_offset", 0.0)),
+        velocity_offset=velocity_offset,
         plan=plan,
+        coherence=coherence_summary(measurement, velocity_offset),
     )
-    result = plan.result
-    set_report_result(report, result)
+    set_report_result(report, plan.result)
     steps = [m for m in session.measurements if m.start_tick is None and m.target_velocity]
-    accepted = False
-    for i, entry in enumerate(verifications):
+    # the live session's verification loop, fed the logged verifications
+    loop = VerificationLoop(plan, peaking_db)
+    for entry in verifications:
         m, c = entry.measurement, entry.capture
-        differs = _design_differs(m.settings, result)
+        if loop.done:
+            last = loop.attempts[-1]
+            if loop.accepted:
+                raise ReplayError(
+                    f"node {node}: the replay accepts verification {last.number} ({last.verdict.message}) "
+                    "but the session measured again: the log's measurement is not the one the session judged"
+                )
+            raise ReplayError(
+                f"node {node}: the session verified again on line {m.line}, but the {plan.strategy} "
+                f"strategy gives up after {loop.max_attempts} failed verifications"
+            )
+        differs = _design_differs(m.settings, loop.design)
         if differs:
             raise ReplayError(
                 f"node {node}: the design replayed from the log is not what the session wrote before "
-                f"verification {i + 1} (line {m.line}): {differs}"
+                f"verification {len(loop.attempts) + 1} (line {m.line}): {differs}"
             )
-        last = i == len(verifications) - 1
         if c is None:
-            messages.append(
-                f"verification {i + 1}: the excitation ended early ({m.end_reason}); backing off by 1 dB"
-            )
-            result = back_off(plan, result)
-            continue
-        verified = estimate(c)
-        verdict = judge_verification(
-            verified, peaking_db, integrators(float(m.settings.get("velocity_loop.Tn", 0.0)))
-        )
-        later_steps = [s for s in steps if s.position > m.position]
-        step = None
-        if later_steps:
-            s = later_steps[0]
-            step_frames, _ = order_window(s.frames, s.stream_start)
-            step = step_from_frames(
-                step_frames, s.stream_start, s.target_velocity, round(STEP_SETTLE_S / TS_V)
-            )
-        set_report_result(report, result, verdict, verified, step)
-        if verdict.accepted:
-            if not last:
-                raise ReplayError(
-                    f"node {node}: the replay accepts verification {i + 1} ({verdict.message}) but the "
-                    "session measured again: the log's measurement is not the one the session judged"
+            attempt = loop.record(LimitHit(str(m.end_reason)))
+        else:
+            verified = estimate(c)
+            attempt = loop.record(verified)
+            later_steps = [s for s in steps if s.position > m.position]
+            step = None
+            if later_steps:
+                s = later_steps[0]
+                step_frames, _ = order_window(s.frames, s.stream_start)
+                step = step_from_frames(
+                    step_frames, s.stream_start, s.target_velocity, round(STEP_SETTLE_S / TS_V)
                 )
-            accepted = True
-            break
-        messages.append(f"verification {i + 1}: {verdict.message}; backing off Kp by 1 dB")
-        result = back_off(plan, result)
+            set_report_result(report, attempt.design, attempt.verdict, verified, step)
+        if not attempt.accepted:
+            messages.append(loop.message(attempt))
+    accepted = loop.accepted
     checked = [
         "the session is complete",
         f"every measurement used lost at most {100 * max_lost_share:g} % of its samples",
     ]
-    if accepted and session.outcome_command != SESSION_COMMIT:
+    if accepted and session.outcome_command != bus.SESSION_CMD_COMMIT:
         raise ReplayError(
             f"node {node}: the replay accepts the last verification, but the session was not committed"
         )
-    if session.outcome_command == SESSION_COMMIT:
+    if session.outcome_command == bus.SESSION_CMD_COMMIT:
         if not accepted:
             raise ReplayError(
                 f"node {node}: the session committed, but the replay does not accept its last verification"
-                + (f" ({verdict.message})" if verifications and verifications[-1].capture is not None else "")
+                + (f" ({loop.attempts[-1].problem})" if loop.attempts else "")
             )
         outcome = "tuned"
     elif verifications or session.design_writes or not session.ended_as_dry_run:
@@ -1090,10 +1135,74 @@ def replay_sessions(
     peaking_db: float = 1.0,
     strategy: str = "paper",
     max_lost_share: float = 0.05,
-) -> Iterator[tuple[SessionLog, dict | None, ReplayError | None]]:
+) -> Iterator[tuple[SessionLog, Report | None, ReplayError | None]]:
     """Each session with its report, or the reason it cannot be replayed."""
     for session in sessions:
         try:
             yield session, replay_session(session, peaking_db, max_lost_share, strategy), None
         except ReplayError as error:
             yield session, None, error
+
+
+def replay_chunks(
+    chunks: Iterable[Frames],
+    replay: LogReplay,
+    peaking_db: float = 1.0,
+    strategy: str = "paper",
+    log_info: Callable[[], dict] | None = None,
+) -> Iterator[tuple[SessionLog, Report | None, ReplayError | None]]:
+    """Each session in `chunks` (a log's frames, in log order) as soon as it ends, with its report or
+    the reason it cannot be replayed. A report's ``replay`` section gets `log_info()` (what the log
+    reader found so far: broken lines, drop counts) and the frames `replay` has counted so far."""
+
+    def sessions() -> Iterator[SessionLog]:
+        for chunk in chunks:
+            yield from replay.feed(chunk)
+        yield from replay.finish()
+
+    for session, report, error in replay_sessions(sessions(), peaking_db, strategy):
+        if report is not None:
+            report["replay"].update(
+                log_info() if log_info is not None else {},
+                frames=replay.frames,
+                foreign_frames=replay.foreign_frames,
+            )
+        yield session, report, error
+
+
+def replay_frames(
+    frames: Frames, node_id: int | None = None, peaking_db: float = 1.0, strategy: str = "paper"
+) -> list[Report]:
+    """The reports of every session of `node_id` (or of every node) in `frames` (a whole log in
+    memory); raises ``ReplayError`` when a session cannot be replayed as it ran, or none holds a
+    tuning (a session without one is left out)."""
+    replay = LogReplay(node_id)
+    reports: list[Report] = []
+    refused: list[str] = []
+    for _, report, error in replay_chunks([frames], replay, peaking_db, strategy):
+        if error is None:
+            reports.append(report)
+        elif not isinstance(error, NotATuningSession):
+            refused.append(str(error))
+    if refused:
+        raise ReplayError("; ".join(refused))
+    if not reports:
+        raise ReplayError(replay.nothing_replayed())
+    return reports
+
+
+_SESSION_COMMAND_MULTIPLEXER = struct.pack("<HB", bus.SESSION_COMMAND.index, bus.SESSION_COMMAND.subindex)
+
+
+def ends_a_session(arbitration_id: int, data: bytes, nodes: Container[int]) -> bool:
+    """Is this frame a host's commit or abort of the commissioning session (the initiate of an SDO
+    write of 0x2100 sub 1, commit or abort) to one of `nodes`? After its answer the session is over."""
+    node = arbitration_id - bus.COB_SDO_RX
+    return (
+        1 <= node <= 127
+        and node in nodes
+        and len(data) == 8
+        and data[0] & 0xE0 == REQUEST_DOWNLOAD
+        and data[1:4] == _SESSION_COMMAND_MULTIPLEXER
+        and data[4] in (bus.SESSION_CMD_COMMIT, bus.SESSION_CMD_ABORT)
+    )

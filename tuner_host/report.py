@@ -1,28 +1,23 @@
-"""The tuning report: report.json, the plots (PNG) and one self-contained report.html.
+"""The tuning report as people read it: the plots (PNG), one self-contained report.html and the console
+table.
 
-The input is the report dictionary of a tuning run (schema ``servo-tune.report/1``): all quantities
-SI, frequencies in Hz, Kp in A/(rad/s), Tn in s (0 = integral off), complex arrays stored as
-``{"re": [...], "im": [...]}``. Loop definitions follow ``drive-model.md``: open loop L = V/E,
-closed loop T = L/(1+L); the peaking oval of the Nichols chart is the contour |T| = target peaking.
-
-Metric values may be missing (None), NaN or infinite (e.g. no phase crossover: gain margin inf);
-they are shown as "—" (missing) or "∞". report.json never holds NaN or Infinity: :func:`to_json_safe`
-turns them into null. Optional curves (before, verified, step, gain increase) that are missing or null
-simply leave out their lines or their plot.
+The input is a report.json dictionary (``report_json.Report``; what the keys hold and their units are
+described there). Metric values may be missing (None), NaN or infinite (e.g. no phase crossover: gain
+margin inf); they are shown as "—" (missing) or "∞". Optional curves (before, verified, step, gain
+increase) that are missing or null simply leave out their lines or their plot. The HTML is the jinja2
+template ``templates/report.html`` (autoescaped); this module computes what its tables show.
 """
 
 from __future__ import annotations
 
 import base64
-import html
-import json
 import logging
 import math
-import os
 from collections.abc import Mapping, Sequence
 from pathlib import Path
 from typing import Any
 
+import jinja2
 import matplotlib
 import numpy as np
 
@@ -30,17 +25,15 @@ matplotlib.use("Agg")
 import matplotlib.pyplot as plt  # noqa: E402
 from rich.table import Table  # noqa: E402
 
-from drive_emulator.filters import FIELDS_USED  # noqa: E402
+from drive_emulator.contract.filters import FIELDS_USED  # noqa: E402
+
+from .metrics import crossover_hz, peaking_oval  # noqa: E402
+from .report_json import complex_from_json, write_report_json  # noqa: E402
 
 __all__ = [
     "METRICS",
     "PLOT_NAMES",
-    "complex_from_json",
-    "complex_to_json",
     "console_table",
-    "crossover_hz",
-    "peaking_oval",
-    "to_json_safe",
     "write_html",
     "write_plots",
     "write_report",
@@ -48,7 +41,6 @@ __all__ = [
 
 log = logging.getLogger(__name__)
 
-SCHEMA = "servo-tune.report/1"
 DPI = 150
 FIGSIZE = (8.0, 6.0)
 PLOT_NAMES: tuple[str, ...] = (
@@ -76,60 +68,6 @@ STEP_METRICS: tuple[tuple[str, str, str, float, str], ...] = (
 MISSING = "—"
 
 COLORS = {"before": "tab:gray", "predicted": "tab:blue", "verified": "tab:red"}
-
-
-# --------------------------------------------------------------------------------------------------
-# JSON
-# --------------------------------------------------------------------------------------------------
-def complex_to_json(z: np.ndarray) -> dict:
-    """A complex array as ``{"re": [...], "im": [...]}`` (plain Python floats, exact)."""
-    a = np.asarray(z, dtype=complex).ravel()
-    return {"re": a.real.tolist(), "im": a.imag.tolist()}
-
-
-def complex_from_json(d: dict) -> np.ndarray:
-    """The complex array of ``{"re": [...], "im": [...]}``; null entries (NaN/inf in JSON) become NaN.
-
-    A complex array passed in is returned as such (so callers may hold either form).
-    """
-    if isinstance(d, np.ndarray):
-        return d.astype(complex)
-    if not isinstance(d, Mapping) or "re" not in d or "im" not in d:
-        raise ValueError(
-            f"a complex array needs the form {{'re': [...], 'im': [...]}}, got {type(d).__name__}"
-        )
-    re = np.array([np.nan if v is None else v for v in d["re"]], dtype=float)
-    im = np.array([np.nan if v is None else v for v in d["im"]], dtype=float)
-    if re.shape != im.shape:
-        raise ValueError(f"complex array: 're' has {re.size} values but 'im' has {im.size}")
-    return re + 1j * im
-
-
-def to_json_safe(obj: Any) -> Any:
-    """``obj`` in plain JSON types: NaN/inf -> None, numpy scalars and arrays -> Python, complex arrays
-    -> ``{"re", "im"}``, tuples -> lists, Paths -> str, mapping keys -> str."""
-    if obj is None or isinstance(obj, (bool, str)):
-        return obj
-    if isinstance(obj, np.bool_):
-        return bool(obj)
-    if isinstance(obj, (int, np.integer)):
-        return int(obj)
-    if isinstance(obj, (float, np.floating)):
-        value = float(obj)
-        return value if math.isfinite(value) else None
-    if isinstance(obj, (complex, np.complexfloating)):
-        return {"re": to_json_safe(obj.real), "im": to_json_safe(obj.imag)}
-    if isinstance(obj, np.ndarray):
-        if np.iscomplexobj(obj):
-            return to_json_safe(complex_to_json(obj))
-        return [to_json_safe(v) for v in obj.tolist()]
-    if isinstance(obj, Mapping):
-        return {str(k): to_json_safe(v) for k, v in obj.items()}
-    if isinstance(obj, (list, tuple, set, frozenset)):
-        return [to_json_safe(v) for v in obj]
-    if isinstance(obj, Path):
-        return str(obj)
-    raise TypeError(f"cannot write a {type(obj).__name__} to JSON")
 
 
 # --------------------------------------------------------------------------------------------------
@@ -204,47 +142,6 @@ def _phase_deg(z: np.ndarray, ref_index: int = 0) -> np.ndarray:
     ref = phase[ref_index] if ok[ref_index] else phase[ok][0]
     phase -= 360.0 * math.ceil(ref / 360.0)
     return phase
-
-
-def crossover_hz(freq_hz: np.ndarray, L: np.ndarray) -> float | None:
-    """The lowest frequency where |L| falls through 1 (0 dB), interpolated linearly in log f and dB."""
-    f = np.asarray(freq_hz, dtype=float)
-    mag = _db(np.asarray(L, dtype=complex))
-    for k in range(f.size - 1):
-        a, b = mag[k], mag[k + 1]
-        if np.isfinite(a) and np.isfinite(b) and a >= 0.0 > b:
-            x = a / (a - b)
-            return float(10.0 ** (np.log10(f[k]) + x * (np.log10(f[k + 1]) - np.log10(f[k]))))
-    return None
-
-
-def peaking_oval(peaking_db: float, n: int = 721) -> tuple[np.ndarray, np.ndarray, np.ndarray]:
-    """The Nichols-chart contour |L/(1+L)| = M for M = 10^(peaking_db/20) > 1.
-
-    In the L-plane these points form the circle with center -M^2/(M^2-1) and radius M/(M^2-1); it
-    lies wholly in Re L < 0, so its phase stays within (-270, -90) deg. Returns ``(L, phase_deg,
-    gain_db)``, a closed curve of ``n`` points (first = last), phase in (-360, 0].
-    """
-    if not (math.isfinite(peaking_db) and peaking_db > 0.0):
-        raise ValueError(f"the peaking oval needs a peaking > 0 dB, got {peaking_db!r}")
-    if n < 8:
-        raise ValueError(f"the peaking oval needs at least 8 points, got {n}")
-    M = 10.0 ** (peaking_db / 20.0)
-    center = -(M * M) / (M * M - 1.0)
-    radius = M / (M * M - 1.0)
-
-    def chart(theta: np.ndarray) -> tuple[np.ndarray, np.ndarray, np.ndarray]:
-        L = center + radius * np.exp(1j * theta)
-        return L, np.mod(np.degrees(np.angle(L)), 360.0) - 360.0, 20.0 * np.log10(np.abs(L))
-
-    # uniform in the circle's angle crowds the far side and thins the near side on the chart: place the
-    # points evenly by arc length on the Nichols chart (deg and dB), each still exactly on the circle
-    theta_fine = np.linspace(0.0, 2.0 * np.pi, 20 * n + 1)
-    _, p_fine, g_fine = chart(theta_fine)
-    arc = np.concatenate(([0.0], np.cumsum(np.hypot(np.diff(p_fine), np.diff(g_fine)))))
-    theta = np.interp(np.linspace(0.0, arc[-1], n), arc, theta_fine)
-    theta[0], theta[-1] = 0.0, 0.0  # closed: first = last
-    return chart(theta)
 
 
 def _filters_from_params(params: Mapping[str, Any] | None) -> list[dict]:
@@ -382,7 +279,7 @@ def _plot_open_loop(report: Mapping[str, Any], path: Path) -> Path | None:
     mags, phases = [], []
     for i, (name, f, L) in enumerate(curves):
         mag = _db(L)
-        fc = crossover_hz(f, L)
+        fc = _finite(crossover_hz(f, L))
         ref = int(np.argmin(np.abs(f - fc))) if fc else 0
         phase = _phase_deg(L, ref)
         mags.append(mag)
@@ -459,7 +356,7 @@ def _plot_nichols(report: Mapping[str, Any], path: Path) -> Path | None:
     fig, ax = plt.subplots(figsize=FIGSIZE, layout="constrained")
     gains = []
     for i, (name, f, L) in enumerate(curves):
-        fc = crossover_hz(f, L)
+        fc = _finite(crossover_hz(f, L))
         ref = int(np.argmin(np.abs(f - fc))) if fc else 0
         phase = _phase_deg(L, ref)
         gain = _db(L)
@@ -621,23 +518,6 @@ def write_plots(report: dict, out_dir: Path, *, strict: bool = False) -> dict[st
 # --------------------------------------------------------------------------------------------------
 # HTML
 # --------------------------------------------------------------------------------------------------
-_CSS = """
-body { font-family: -apple-system, "Segoe UI", Helvetica, Arial, sans-serif; margin: 2em auto;
-       max-width: 1100px; color: #222; line-height: 1.4; }
-h1 { border-bottom: 2px solid #446; padding-bottom: .2em; }
-h2 { color: #335; margin-top: 1.6em; }
-table { border-collapse: collapse; margin: .5em 0 1em 0; }
-th, td { border: 1px solid #bbc; padding: .25em .7em; text-align: left; vertical-align: top; }
-th { background: #eef; }
-td.num { text-align: right; font-variant-numeric: tabular-nums; }
-.outcome { font-weight: bold; padding: .1em .5em; border-radius: .3em; }
-.outcome-tuned { background: #cfc; } .outcome-rolled_back { background: #fcc; }
-.outcome-dry_run { background: #ffc; }
-figure { margin: 1em 0; } figure img { max-width: 100%; border: 1px solid #ddd; }
-figcaption { color: #555; font-size: .9em; }
-ul.messages li { margin: .2em 0; }
-"""
-
 _CAPTIONS = {
     "open_loop_bode": "Open-loop Bode plot |L| and phase: before, predicted and verified.",
     "closed_loop_bode": "Closed-loop Bode plot |T| and phase with the -3 dB line and the peaking target.",
@@ -647,21 +527,19 @@ _CAPTIONS = {
     "step_response": "Verified velocity step response.",
 }
 
+_TEMPLATES = jinja2.Environment(
+    loader=jinja2.PackageLoader("tuner_host", "templates"),
+    autoescape=True,
+    trim_blocks=True,
+    lstrip_blocks=True,
+    keep_trailing_newline=True,
+    undefined=jinja2.StrictUndefined,
+)
 
-def _e(v: Any) -> str:
-    return html.escape(str(v), quote=True)
 
-
-def _table(header: Sequence[str], rows: Sequence[Sequence[str]], num_from: int = 1) -> str:
-    out = ["<table>", "<tr>" + "".join(f"<th>{_e(h)}</th>" for h in header) + "</tr>"]
-    for row in rows:
-        cells = []
-        for i, cell in enumerate(row):
-            cls = ' class="num"' if i >= num_from else ""
-            cells.append(f"<td{cls}>{_e(cell)}</td>")
-        out.append("<tr>" + "".join(cells) + "</tr>")
-    out.append("</table>")
-    return "\n".join(out)
+def _table(header: Sequence[str], rows: Sequence[Sequence[str]], num_from: int = 1) -> dict[str, Any]:
+    """A table for the template: cells from column `num_from` on are numbers (right-aligned)."""
+    return {"header": list(header), "rows": [list(row) for row in rows], "num_from": num_from}
 
 
 def _value_text(v: Any) -> str:
@@ -670,66 +548,57 @@ def _value_text(v: Any) -> str:
     return MISSING if v is None else str(v)
 
 
-def _html_sections(report: Mapping[str, Any]) -> list[str]:
-    cols = _columns(report)
-    names = ("before", "predicted", "verified")
-    parts = []
-
-    outcome = str(report.get("outcome", "?"))
+def _summary_table(report: Mapping[str, Any]) -> dict[str, Any]:
     timing = report.get("timing") or {}
-    target = _get(report, "target", "peaking_db")
-    summary = [
+    rows = [
         ("Node", _value_text(report.get("node_id"))),
         ("Plant", _value_text(report.get("plant"))),
         ("Schema", _value_text(report.get("schema"))),
-        ("Peaking target", _fmt(target, "{:.2f}", "dB")),
+        ("Peaking target", _fmt(_get(report, "target", "peaking_db"), "{:.2f}", "dB")),
         ("Wall time", _fmt(timing.get("wall_s"), "{:.1f}", "s")),
         ("Drive time", _fmt(timing.get("drive_time_s"), "{:.1f}", "s")),
     ]
-    parts.append(
-        f'<p>Outcome: <span class="outcome outcome-{_e(outcome)}">{_e(outcome)}</span></p>'
-        + _table(("Item", "Value"), summary, num_from=9)
-    )
+    return _table(("Item", "Value"), rows, num_from=9)
 
-    rows = []
-    for key, label, spec, unit in METRICS:
-        rows.append([label] + [_fmt(cols[n]["metrics"].get(key), spec, unit) for n in names])
+
+def _metrics_table(cols: Mapping[str, Mapping[str, Any]]) -> dict[str, Any]:
+    names = ("before", "predicted", "verified")
+    rows = [
+        [label] + [_fmt(cols[n]["metrics"].get(key), spec, unit) for n in names]
+        for key, label, spec, unit in METRICS
+    ]
     rows.append(["Kp"] + [_kp_text(cols[n]["Kp"]) for n in names])
     rows.append(["Tn"] + [_tn_text(cols[n]["Tn"]) for n in names])
     rows.append(["Filters"] + [_filters_text(cols[n]["filters"]) for n in names])
-    parts.append("<h2>Loop metrics</h2>\n" + _table(("Quantity", "Before", "Predicted", "Verified"), rows))
+    return _table(("Quantity", "Before", "Predicted", "Verified"), rows)
 
+
+def _step_table(report: Mapping[str, Any]) -> dict[str, Any] | None:
     step = _get(report, "verified", "step")
-    if isinstance(step, Mapping):
-        srows = [
-            [label, _fmt(step.get(key), spec, unit, scale)] for key, label, spec, scale, unit in STEP_METRICS
-        ]
-        parts.append("<h2>Verified step response</h2>\n" + _table(("Quantity", "Verified"), srows))
+    if not isinstance(step, Mapping):
+        return None
+    rows = [[label, _fmt(step.get(key), spec, unit, scale)] for key, label, spec, scale, unit in STEP_METRICS]
+    return _table(("Quantity", "Verified"), rows)
 
-    result = report.get("result") or {}
-    frows = []
-    for i, f in enumerate(result.get("filters") or [], start=1):
+
+def _result_filters_table(report: Mapping[str, Any]) -> dict[str, Any] | None:
+    rows = []
+    for i, f in enumerate((report.get("result") or {}).get("filters") or [], start=1):
         kind = str(f.get("type", "?"))
         fields = FIELDS_USED.get(kind) or tuple(k for k in f if k != "type")
         text = ", ".join(
             f"{k} = {_fmt(f.get(k), '{:.4g}', 'Hz' if k.startswith('f') else '')}" for k in fields
         )
-        frows.append([str(i), kind, text])
-    gains = [
-        ["Kp", _kp_text(cols["before"]["Kp"]), _kp_text(result.get("Kp"))],
-        ["Tn", _tn_text(cols["before"]["Tn"]), _tn_text(result.get("Tn"))],
-    ]
-    parts.append("<h2>Gains</h2>\n" + _table(("Gain", "Before", "Result"), gains))
-    parts.append(
-        "<h2>Filters (result)</h2>\n"
-        + (_table(("Slot", "Type", "Parameters"), frows, num_from=9) if frows else "<p>No filters.</p>")
-    )
+        rows.append([str(i), kind, text])
+    return _table(("Slot", "Type", "Parameters"), rows, num_from=9) if rows else None
 
+
+def _fit_table(report: Mapping[str, Any]) -> dict[str, Any]:
     fit = report.get("fit") or {}
     lead = fit.get("lead")
-    fit_rows = [["Order", _value_text(fit.get("order"))]]
+    rows = [["Order", _value_text(fit.get("order"))]]
     if isinstance(lead, Mapping):
-        fit_rows += [
+        rows += [
             ["Lead fZ", _fmt(lead.get("fZ"), "{:.1f}", "Hz")],
             ["Lead fP", _fmt(lead.get("fP"), "{:.1f}", "Hz")],
             ["Lead DZ", _fmt(lead.get("DZ"), "{:.3g}")],
@@ -737,12 +606,14 @@ def _html_sections(report: Mapping[str, Any]) -> list[str]:
             ["DC gain", _fmt(lead.get("dc_gain_db"), "{:.2f}", "dB")],
         ]
     else:
-        fit_rows.append(["Lead", "no lead fitted"])
-    fit_rows.append(["Residual (rms)", _fmt(fit.get("residual_db"), "{:.2f}", "dB")])
-    parts.append("<h2>Gain-increase fit</h2>\n" + _table(("Item", "Value"), fit_rows, num_from=9))
+        rows.append(["Lead", "no lead fitted"])
+    rows.append(["Residual (rms)", _fmt(fit.get("residual_db"), "{:.2f}", "dB")])
+    return _table(("Item", "Value"), rows, num_from=9)
 
+
+def _measurement_table(report: Mapping[str, Any]) -> dict[str, Any]:
     meas = report.get("measurement") or {}
-    mrows = [
+    rows = [
         ["Kp during measurement", _kp_text(meas.get("kp"))],
         ["Samples", _value_text(meas.get("samples"))],
         ["Lost samples", _value_text(meas.get("lost_samples"))],
@@ -750,31 +621,23 @@ def _html_sections(report: Mapping[str, Any]) -> list[str]:
     ]
     coh = _array(meas.get("coherence"))
     if coh is not None:
-        mrows.append(["Bins with coherence < 0.9", f"{int(np.sum(coh < 0.9))} of {coh.size}"])
+        rows.append(["Bins with coherence < 0.9", f"{int(np.sum(coh < 0.9))} of {coh.size}"])
     for k, v in (meas.get("excitation") or {}).items():
-        mrows.append([f"Excitation {k}", _value_text(v)])
+        rows.append([f"Excitation {k}", _value_text(v)])
     coherence = report.get("coherence") or {}
     if coherence.get("text"):
-        mrows.append(["Linearity", str(coherence["text"])])
-    parts.append("<h2>Measurement</h2>\n" + _table(("Item", "Value"), mrows, num_from=9))
+        rows.append(["Linearity", str(coherence["text"])])
+    return _table(("Item", "Value"), rows, num_from=9)
 
-    before_params = _get(report, "before", "params") or {}
-    after_params = report.get("after_params") or {}
-    prow = []
-    for name in sorted(set(before_params) | set(after_params)):
-        b, a = before_params.get(name), after_params.get(name)
-        prow.append([name, _value_text(b), _value_text(a), "changed" if b != a else ""])
-    if prow:
-        parts.append(
-            "<h2>Drive parameters</h2>\n" + _table(("Parameter", "Before", "After", ""), prow, num_from=9)
-        )
 
-    parts += _strategy_sections(report)
-
-    messages = report.get("messages") or []
-    items = "".join(f"<li>{_e(m)}</li>" for m in messages) or "<li>none</li>"
-    parts.append(f'<h2>Messages</h2>\n<ul class="messages">{items}</ul>')
-    return parts
+def _parameters_table(report: Mapping[str, Any]) -> dict[str, Any] | None:
+    before = _get(report, "before", "params") or {}
+    after = report.get("after_params") or {}
+    rows = []
+    for name in sorted(set(before) | set(after)):
+        b, a = before.get(name), after.get(name)
+        rows.append([name, _value_text(b), _value_text(a), "changed" if b != a else ""])
+    return _table(("Parameter", "Before", "After", ""), rows, num_from=9) if rows else None
 
 
 def _robustness_text(robustness: Mapping[str, Any] | None) -> str:
@@ -785,11 +648,8 @@ def _robustness_text(robustness: Mapping[str, Any] | None) -> str:
     return text + ("" if robustness.get("all_stable", True) else ", a variant unstable")
 
 
-def _strategy_sections(report: Mapping[str, Any]) -> list[str]:
+def _strategy_table(strategy: Mapping[str, Any]) -> dict[str, Any]:
     """The strategy's decisions, its robustness and the paper's design on the same data."""
-    strategy = report.get("strategy")
-    if not isinstance(strategy, Mapping):
-        return []
     robustness = strategy.get("robustness") or {}
     paper = strategy.get("paper") or {}
     rows = [
@@ -818,25 +678,39 @@ def _strategy_sections(report: Mapping[str, Any]) -> list[str]:
             ],
             ["Stability guard", f"{inertia.get('guard_steps_db')} dB below the rigid rule"],
         ]
-    parts = ["<h2>Strategy</h2>\n" + _table(("Item", "Value"), rows, num_from=9)]
+    return _table(("Item", "Value"), rows, num_from=9)
+
+
+def _optimiser_table(strategy: Mapping[str, Any]) -> dict[str, Any] | None:
+    """The best design of each filter chain the optimiser tried."""
     optimal = strategy.get("optimal")
-    if isinstance(optimal, Mapping) and optimal.get("tried"):
-        trows = [
-            [
-                str(r.get("chain")),
-                _filters_text(r.get("filters")) or "-",
-                _fmt(r.get("bandwidth_hz"), "{:.1f}", "Hz"),
-                _fmt(r.get("clear_bandwidth_hz"), "{:.1f}", "Hz"),
-                _fmt(r.get("robust_worst_peaking_db"), "{:.2f}", "dB"),
-                "yes" if r.get("kp_lowered_for_robustness") else "",
-            ]
-            for r in optimal["tried"]
+    if not (isinstance(optimal, Mapping) and optimal.get("tried")):
+        return None
+    rows = [
+        [
+            str(r.get("chain")),
+            _filters_text(r.get("filters")) or "-",
+            _fmt(r.get("bandwidth_hz"), "{:.1f}", "Hz"),
+            _fmt(r.get("clear_bandwidth_hz"), "{:.1f}", "Hz"),
+            _fmt(r.get("robust_worst_peaking_db"), "{:.2f}", "dB"),
+            "yes" if r.get("kp_lowered_for_robustness") else "",
         ]
-        parts.append(
-            "<h2>Optimiser: best of each chain</h2>\n"
-            + _table(("Chain", "Filters", "-3 dB", "-2.5 dB", "Worst varied", "Lowered"), trows, num_from=2)
-        )
-    return parts
+        for r in optimal["tried"]
+    ]
+    return _table(("Chain", "Filters", "-3 dB", "-2.5 dB", "Worst varied", "Lowered"), rows, num_from=2)
+
+
+def _figures(plots: Mapping[str, Path]) -> list[dict[str, str]]:
+    """The plots in :data:`PLOT_NAMES` order (any others after), as base64 PNG data."""
+    names = [n for n in PLOT_NAMES if n in plots] + [n for n in plots if n not in PLOT_NAMES]
+    return [
+        {
+            "name": name,
+            "caption": _CAPTIONS.get(name, name),
+            "data": base64.b64encode(Path(plots[name]).read_bytes()).decode("ascii"),
+        }
+        for name in names
+    ]
 
 
 def write_html(report: dict, plots: dict[str, Path], path: Path) -> None:
@@ -844,50 +718,38 @@ def write_html(report: dict, plots: dict[str, Path], path: Path) -> None:
     title = f"Servo tuning report — node {report.get('node_id', '?')}"
     if report.get("plant"):
         title += f" ({report['plant']})"
-    body = [f"<h1>{_e(title)}</h1>"]
-    sections = _html_sections(report)
-    body += sections[:2]
-    if plots:
-        body.append("<h2>Plots</h2>")
-    for name in [n for n in PLOT_NAMES if n in plots] + [n for n in plots if n not in PLOT_NAMES]:
-        data = base64.b64encode(Path(plots[name]).read_bytes()).decode("ascii")
-        caption = _CAPTIONS.get(name, name)
-        body.append(
-            f'<figure id="{_e(name)}"><img alt="{_e(caption)}" src="data:image/png;base64,{data}">'
-            f"<figcaption>{_e(caption)}</figcaption></figure>"
-        )
-    body += sections[2:]
-    doc = (
-        '<!DOCTYPE html>\n<html lang="en">\n<head>\n<meta charset="utf-8">\n'
-        f"<title>{_e(title)}</title>\n<style>{_CSS}</style>\n</head>\n<body>\n"
-        + "\n".join(body)
-        + "\n</body>\n</html>\n"
+    cols = _columns(report)
+    result = report.get("result") or {}
+    strategy = report.get("strategy")
+    strategy = strategy if isinstance(strategy, Mapping) else None
+    gains = [
+        ["Kp", _kp_text(cols["before"]["Kp"]), _kp_text(result.get("Kp"))],
+        ["Tn", _tn_text(cols["before"]["Tn"]), _tn_text(result.get("Tn"))],
+    ]
+    html = _TEMPLATES.get_template("report.html").render(
+        title=title,
+        outcome=str(report.get("outcome", "?")),
+        summary=_summary_table(report),
+        metrics=_metrics_table(cols),
+        figures=_figures(plots),
+        step=_step_table(report),
+        gains=_table(("Gain", "Before", "Result"), gains),
+        filters=_result_filters_table(report),
+        fit=_fit_table(report),
+        measurement=_measurement_table(report),
+        parameters=_parameters_table(report),
+        strategy=None if strategy is None else _strategy_table(strategy),
+        optimiser=None if strategy is None else _optimiser_table(strategy),
+        messages=[str(m) for m in report.get("messages") or []],
     )
-    Path(path).write_text(doc, encoding="utf-8")
-
-
-def write_text_atomic(path: Path, text: str) -> None:
-    """Write `text` to `path` through a temporary file and a rename: a full disk leaves the old file
-    (or none), never a truncated one."""
-    path = Path(path)
-    temporary = path.with_name(f".{path.name}.tmp")
-    try:
-        temporary.write_text(text, encoding="utf-8")
-        os.replace(temporary, path)
-    except OSError as error:
-        temporary.unlink(missing_ok=True)
-        raise OSError(error.errno, error.strerror, str(path)) from error  # the file meant, not the temp
-    except BaseException:
-        temporary.unlink(missing_ok=True)
-        raise
+    Path(path).write_text(html, encoding="utf-8")
 
 
 def write_report(report: dict, out_dir: Path) -> dict[str, Path]:
     """Write report.json, the PNGs and report.html into ``out_dir``; returns {"json", "html", plot names}."""
     out_dir = Path(out_dir)
     out_dir.mkdir(parents=True, exist_ok=True)
-    json_path = out_dir / "report.json"
-    write_text_atomic(json_path, json.dumps(to_json_safe(report), indent=1, allow_nan=False) + "\n")
+    json_path = write_report_json(report, out_dir / "report.json")
     plots = write_plots(report, out_dir)
     html_path = out_dir / "report.html"
     write_html(report, plots, html_path)

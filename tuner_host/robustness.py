@@ -25,11 +25,12 @@ from dataclasses import dataclass
 
 import numpy as np
 
-from drive_emulator.model import filter_chain_response, pi_response
+from drive_emulator.contract.model import filter_chain_response, pi_response
 
 from .fit import LeadFit, MotorData, fit_lead, motor_only_response
 from .inertia import estimate_inertia
-from .pi_design import PIDesign, peak_db
+from .metrics import peak_db
+from .pi_design import PIDesign
 from .stability import integrators, nyquist
 
 __all__ = ["PlantVariant", "Robustness", "assess", "plant_variants"]

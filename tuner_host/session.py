@@ -15,7 +15,8 @@
 4. PI by the peaking oval on the measured G (never an unstable or limit-violating prediction);
 5. write filters and gains in an order whose every intermediate state is predicted stable;
 6. verify: measure the new open and closed loop and a small velocity step; back off or roll back when
-   the measured peaking exceeds the target by more than 0.5 dB or the loop looks unstable;
+   the measured peaking exceeds the target by more than 0.5 dB or the loop looks unstable (the loop of
+   ``verification``, which the replay runs on the logged measurements);
 7. commit (and ``save``), or on any failure, timeout, fault or Ctrl-C: restore the backup and leave
    the drive disabled and not exciting (read back before the message says so).
 
@@ -39,10 +40,10 @@ import can
 import canopen
 import numpy as np
 
-from drive_emulator.excitation import ExcitationSpec
-from drive_emulator.filters import FILTER_FIELDS, FilterSpec
-from drive_emulator.model import filter_chain_response
-from drive_emulator.timing import TS_V
+from drive_emulator.contract.bus import N_FILTER_SLOTS, VELOCITY_UNIT_RAD_S
+from drive_emulator.contract.excitation import ExcitationSpec
+from drive_emulator.contract.filters import FILTER_FIELDS, FilterSpec
+from drive_emulator.contract.timing import TS_V
 
 from .capture import StreamCapture
 from .client import DriveClient, DriveError, DriveState, wait_until
@@ -51,55 +52,39 @@ from .frf import LoopMeasurement
 from .pi_design import PIDesign, predict
 from .procedure import (
     MEASUREMENT_RETRIES,
-    N_FILTER_SLOTS,
-    REPORT_SCHEMA,
     STEP_SETTLE_S,
     Capture,
     TuningPlan,
-    back_off,
-    build_report_skeleton,
     capture_from_frames,
     coherence_summary,
-    complex_json,
     estimate,
-    judge_verification,
     looks_stable,
     lost_too_much,
     nonlinearity_check,
     plan_tuning,
     resolution_bits,
-    set_report_result,
     step_from_frames,
 )
-from .report import write_text_atomic
+from .report_json import (
+    Report,
+    build_measure_report,
+    build_report_skeleton,
+    set_report_result,
+    write_text_atomic,
+)
 from .stability import integrators
+from .verification import (
+    LimitHit,
+    VerificationLoop,
+    judge_verification,
+    quantise_amplitude,
+    verification_amplitude,
+)
 
-# excitation amplitudes exactly representable in REAL32, so host and drive agree
-AMPLITUDE_QUANTUM = 1.0 / 64.0
 START_AMPLITUDE_QUANTA = 20  # first ranging amplitude, in quanta of the velocity estimate
 STREAM_STALL_S = 10.0  # no stream frame for this long during a measurement: the link is dead
 MIN_AMPLITUDE_QUANTA = 400  # the measurement amplitude floor, in quanta of the velocity estimate
-VERIFY_ATTEMPTS = 3  # verifications (each after a 1 dB back-off) before the session rolls back
-INERTIA_ATTEMPTS = 6  # the inertia baseline steps its stiffness down like a vendor's tuner
-
-
-VOLTAGE_SHARE = 0.6  # share of the current loop's voltage clamp a verification's current step may use
-
-
-def verification_slew_bound(motor: MotorData, result: PIDesign) -> float:
-    """Largest PRBS amplitude at the velocity command, rad/s, whose current steps stay linear.
-
-    A PRBS edge moves the velocity error by twice the amplitude, and the current command by Kp times
-    that through the filters' high-frequency gain (from -i to +i: twice the current peak). The current
-    PI (its gain 2 pi f_c L, as the drive designs it) asks for that step times its gain in volts; past
-    the clamp dc_bus / sqrt(3) the current slews instead and the measured loop is no longer the linear
-    one. The bound keeps the step within `VOLTAGE_SHARE` of the clamp.
-    """
-    kp_current = 2 * math.pi * motor.current_loop_hz * motor.L
-    v_clamp = motor.dc_bus_v / math.sqrt(3)
-    f_high = np.linspace(0.25 / TS_V, 0.5 / TS_V, 64)
-    hf_gain = float(np.max(np.abs(filter_chain_response(result.filters, f_high))))
-    return VOLTAGE_SHARE * v_clamp / (kp_current * 2 * 2 * result.Kp * max(hf_gain, 1e-6))
+STANDSTILL_RAD_S = 50 * VELOCITY_UNIT_RAD_S  # after the step the motor is at rest below this (1.2 rad/s)
 
 
 class TuningError(RuntimeError):
@@ -168,10 +153,6 @@ class SessionState:
     messages: list[str] = field(default_factory=list)
     captures: dict[str, Capture] = field(default_factory=dict)
     standstill: LoopMeasurement | None = None
-
-
-def _quantise_amplitude(amplitude: float) -> float:
-    return max(AMPLITUDE_QUANTUM, round(amplitude / AMPLITUDE_QUANTUM) * AMPLITUDE_QUANTUM)
 
 
 def _filter_params(slot: int, spec: FilterSpec) -> dict[str, object]:
@@ -269,7 +250,7 @@ class TuningSession:
         self._wall_start = 0.0
         self._tick_start = 0
         self._drive_ticks_used = 0
-        self._report: dict | None = None
+        self._report: Report | None = None
         self._committed = False
         self._saved = False
         self._motor: MotorData | None = None  # the drive's motor data, read once at connect
@@ -388,7 +369,7 @@ class TuningSession:
             # the lowest resonance needs a finer frequency grid (about a tenth of its frequency)
             self.state.messages.append(
                 f"lowest resonance near {plan.lead.fZ:.1f} Hz: measuring again with {needed}-bit PRBS "
-                f"({4000 / ((1 << needed) - 1):.2f} Hz resolution)"
+                f"({1 / (TS_V * ((1 << needed) - 1)):.2f} Hz resolution)"
             )
             bits = needed
             capture = self._capture("open_loop", amplitude, bits, periods=o.periods)
@@ -428,27 +409,21 @@ class TuningSession:
             self._finish(commit=False)
             return self._complete(report)
 
-        # 5. write, 6. verify (with back-off). A verification whose excitation hits the current or
-        # velocity limit is a loop far off its prediction (an oscillation): it backs off as well.
-        attempts = INERTIA_ATTEMPTS if o.strategy == "inertia" else VERIFY_ATTEMPTS
-        for attempt in range(attempts):
-            self._write_result(plan, result)
+        # 5. write, 6. verify: the loop (``verification``) judges and backs off, the replay's too
+        loop = VerificationLoop(plan, o.peaking_db)
+        while not loop.done:
+            self._write_result(plan, loop.design)
             try:
-                verdict, verified_measurement, step = self._verify(result, amplitude, bits)
+                measured, step = self._verify(loop.design, amplitude, bits)
             except _ExcitationEnded as ended:
-                problem = f"the excitation hit the {ended.reason} limit"
+                attempt = loop.record(LimitHit(ended.reason))
             else:
-                self._set_result(report, result, verdict, verified_measurement, step)
-                if verdict.accepted:
-                    break
-                problem = verdict.message
-            self.state.messages.append(f"verification {attempt + 1}: {problem}; backing off by 1 dB")
-            result = back_off(plan, result)
-        else:
-            raise TuningError(
-                f"the verified loop keeps failing ({problem}; target {o.peaking_db + 0.5:.2f} dB) "
-                f"after {attempts} attempts"
-            )
+                attempt = loop.record(measured)
+                self._set_result(report, attempt.design, attempt.verdict, measured, step)
+            if not attempt.accepted:
+                self.state.messages.append(loop.message(attempt))
+        if not loop.accepted:
+            raise TuningError(loop.failure())
         report["outcome"] = "tuned"
         self._check_log()  # a session without its log is not committed
         self._finish(commit=True)
@@ -483,7 +458,7 @@ class TuningSession:
         self.state.messages.append(f"faults cleared by the CiA 402 fault reset: {found}")
 
     # ------------------------------------------------------------------ measurement
-    def _measure_present(self, identity: dict, motor) -> dict:
+    def _measure_present(self, identity: dict, motor) -> Report:
         """``servo-tune measure``: the open and closed loop with the drive's present parameters."""
         c, o = self.client, self.options
         backup = self.state.backup
@@ -491,7 +466,7 @@ class TuningSession:
         kp = float(backup["velocity_loop.Kp"])
         quantum = 2 * math.pi / motor.encoder_counts / TS_V
         i_limit = float(c.get("limits.current"))
-        amplitude = _quantise_amplitude(
+        amplitude = quantise_amplitude(
             min(2 * MIN_AMPLITUDE_QUANTA * quantum, o.current_share * i_limit / (2 * max(kp, 1e-6)))
         )
         self.progress("measure", 0.0)
@@ -503,39 +478,20 @@ class TuningSession:
         self.progress("measure", 0.7)
         step = self._step()
         self.progress("measure", 1.0)
-        report = {
-            "schema": REPORT_SCHEMA,
-            "node_id": c.node_id,
-            "plant": o.plant_name,
-            "identity": identity,
-            "target": {"peaking_db": o.peaking_db},
-            "before": {"params": backup, "metrics": verdict.metrics.as_dict()},
-            "measurement": {
-                "kp": kp,
-                "excitation": {
-                    "kind": "prbs",
-                    "amplitude": amplitude,
-                    "prbs_bits": o.prbs_bits,
-                    "prbs_divider": 1,
-                },
-                "samples": int(capture.tick.size),
-                "lost_samples": int(capture.lost),
-                "duration_s": float(capture.expected * TS_V),
-                "freq_hz": measurement.freq_hz.tolist(),
-                "L": complex_json(measurement.L),
-                "T": complex_json(measurement.T),
-                "coherence": measurement.coherence.tolist(),
-            },
-            "verified": {**verdict.metrics.as_dict(), "step": step["metrics"]},
-            "curves": {
-                "freq_hz": measurement.freq_hz.tolist(),
-                "verified_L": complex_json(measurement.L),
-                "verified_T": complex_json(measurement.T),
-                "step": step["curve"],
-            },
-            "motor": motor.__dict__,
-            "outcome": "measured",
-        }
+        report = build_measure_report(
+            node_id=c.node_id,
+            plant=o.plant_name,
+            identity=identity,
+            peaking_db=o.peaking_db,
+            motor=motor,
+            backup=backup,
+            measurement=measurement,
+            capture=capture,
+            kp=kp,
+            velocity_offset=o.velocity_offset,
+            metrics=verdict.metrics,
+            step=step,
+        )
         self._finish(commit=False)
         return self._complete(report)
 
@@ -589,7 +545,7 @@ class TuningSession:
             raise TuningError(f"the drive holds a different excitation amplitude than written ({amplitude})")
         self.capture.start()
         c.configure_stream(True)
-        stream_start = int(c.node.sdo["stream"]["start_tick"].raw)
+        stream_start = c.stream_start_tick()
         self.capture.anchor(stream_start)
         start_tick = c.start_excitation()
         end_tick = start_tick + (periods + 1) * n
@@ -624,8 +580,8 @@ class TuningSession:
         # With a periodic excitation the encoder's quantisation error is periodic too, so the coherence
         # cannot see it: the amplitude also has to reach a floor of many velocity quanta.
         quantum = 2 * math.pi / motor.encoder_counts / TS_V
-        floor = _quantise_amplitude(MIN_AMPLITUDE_QUANTA * quantum)
-        amplitude = _quantise_amplitude(max(0.5, START_AMPLITUDE_QUANTA * quantum))
+        floor = quantise_amplitude(MIN_AMPLITUDE_QUANTA * quantum)
+        amplitude = quantise_amplitude(max(0.5, START_AMPLITUDE_QUANTA * quantum))
         bits = o.prbs_bits
         ranging_bits = max(8, bits - 1)
         for trial in range(8):
@@ -633,7 +589,7 @@ class TuningSession:
             try:
                 capture = self._capture("ranging", amplitude, ranging_bits, periods=2)
             except _ExcitationEnded as ended:
-                amplitude = _quantise_amplitude(amplitude / 2)
+                amplitude = quantise_amplitude(amplitude / 2)
                 self.state.messages.append(
                     f"excitation ended ({ended.reason}); amplitude lowered to {amplitude}"
                 )
@@ -655,7 +611,7 @@ class TuningSession:
             )
             if good or headroom < 1.25:
                 break
-            amplitude = _quantise_amplitude(amplitude * min(grow, headroom / 1.2))
+            amplitude = quantise_amplitude(amplitude * min(grow, headroom / 1.2))
         if o.velocity_offset:
             self._measure_at_standstill(amplitude, bits)
         self.progress("measure", 0.8)
@@ -698,26 +654,20 @@ class TuningSession:
             c.set_many(values)
         self.progress("write", 1.0)
 
-    def _verify(self, result: PIDesign, amplitude: float, bits: int):
-        """Measure the new loop and a small velocity step."""
+    def _verify(self, design: PIDesign, amplitude: float, bits: int) -> tuple[LoopMeasurement, dict]:
+        """Measure the loop of the written `design` (at ``verification_amplitude`` from the open-loop
+        measurement's `amplitude`) and a small velocity step."""
         self.progress("verify", 0.0)
-        # the same amplitude, unless the higher gain would draw more than the current share from it,
-        # or its current steps would run the current loop into its voltage clamp
         i_limit = float(self.client.get("limits.current"))
-        amplitude_v = _quantise_amplitude(
-            min(
-                amplitude,
-                self.options.current_share * i_limit / (2 * result.Kp),
-                verification_slew_bound(self._motor, result),
-            )
+        amplitude_v = verification_amplitude(
+            design, amplitude, self.options.current_share, i_limit, self._motor
         )
         capture = self._capture("verify", amplitude_v, bits, periods=self.options.periods)
         measurement = estimate(capture)
-        verdict = judge_verification(measurement, self.options.peaking_db, integrators(result.Tn))
         self.progress("verify", 0.7)
         step = self._step()
         self.progress("verify", 1.0)
-        return verdict, measurement, step
+        return measurement, step
 
     def _step(self) -> dict:
         c, o = self.client, self.options
@@ -725,7 +675,7 @@ class TuningSession:
         c.set("excitation.kind", "off")
         self.capture.start()
         c.configure_stream(True)
-        stream_start = int(c.node.sdo["stream"]["start_tick"].raw)
+        stream_start = c.stream_start_tick()
         self.capture.anchor(stream_start)
         size = c.set_velocity(size)  # the velocity the bus can carry, as a replay reads it
         settle_ticks = round(STEP_SETTLE_S / TS_V)
@@ -734,7 +684,7 @@ class TuningSession:
         c.configure_stream(False)
         step = step_from_frames(self.capture.stop(), stream_start, size, settle_ticks)
         self._drive_ticks_used += step["ticks"]
-        wait_until(lambda: abs(float(c.node.sdo[0x606C].raw)) < 50, 2.0)
+        wait_until(lambda: abs(c.velocity_actual()) < STANDSTILL_RAD_S, 2.0)
         return step
 
     # ------------------------------------------------------------------ ending
@@ -832,7 +782,7 @@ class TuningSession:
         return f"the drive reports state {status.state}" + (", excitation running" if exciting else "")
 
     # ------------------------------------------------------------------ report
-    def _report_skeleton(self, identity, motor, measurement, kp, amplitude, bits, plan: TuningPlan) -> dict:
+    def _report_skeleton(self, identity, motor, measurement, kp, amplitude, bits, plan: TuningPlan) -> Report:
         captured = self.state.captures["open_loop"]
         return build_report_skeleton(
             node_id=self.client.node_id,
@@ -846,12 +796,15 @@ class TuningSession:
             kp=kp,
             velocity_offset=self.options.velocity_offset,
             plan=plan,
+            coherence=coherence_summary(measurement, self.options.velocity_offset),
         )
 
-    def _set_result(self, report: dict, result: PIDesign, verdict=None, measurement=None, step=None) -> None:
+    def _set_result(
+        self, report: Report, result: PIDesign, verdict=None, measurement=None, step=None
+    ) -> None:
         set_report_result(report, result, verdict, measurement, step)
 
-    def _complete(self, report: dict) -> dict:
+    def _complete(self, report: Report) -> Report:
         report.setdefault("after_params", self.state.backup if report.get("outcome") == "dry_run" else None)
         report["messages"] = self.state.messages
         report["host_node_id"] = self.client.host_node_id

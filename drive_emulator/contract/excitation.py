@@ -35,6 +35,8 @@ from dataclasses import dataclass
 
 import numpy as np
 
+from .timing import TS_V
+
 __all__ = [
     "EXCITATION_KINDS",
     "FIELD_RANGES",
@@ -54,8 +56,6 @@ __all__ = [
 EXCITATION_KINDS: tuple[str, ...] = ("off", "prbs", "chirp", "multisine", "step")
 """Allowed values of ``ExcitationSpec.kind``."""
 
-TS_V: float = 1.0 / 4000.0
-"""Velocity-loop tick, s."""
 
 PRBS_TAPS: dict[int, tuple[int, ...]] = {
     6: (6, 5),

@@ -13,8 +13,6 @@ Linear means: couplings in contact (no backlash), no Coulomb friction, no clamps
 
 from __future__ import annotations
 
-from dataclasses import dataclass
-
 import numpy as np
 
 from .current_loop import design_current_loop
@@ -92,71 +90,3 @@ def open_loop_response(
 def closed_loop_response(open_loop: np.ndarray) -> np.ndarray:
     """T = L / (1 + L)."""
     return open_loop / (1.0 + open_loop)
-
-
-@dataclass(frozen=True)
-class LoopMetrics:
-    """Key figures of a velocity loop (drive-model.md, "Loop definitions"). NaN/inf where not defined.
-
-    Attributes
-    ----------
-    bandwidth_hz : float
-        Lowest frequency where |T| falls below -3 dB.
-    peaking_db : float
-        max |T|, dB.
-    gain_margin_db : float
-        -|L| in dB where the phase of L first crosses -180 deg (inf if it never does on the grid).
-    phase_margin_deg : float
-        180 deg + phase of L where |L| first falls through 1.
-    crossover_hz : float
-        That frequency.
-    """
-
-    bandwidth_hz: float
-    peaking_db: float
-    gain_margin_db: float
-    phase_margin_deg: float
-    crossover_hz: float
-
-    def as_dict(self) -> dict[str, float]:
-        return {name: float(getattr(self, name)) for name in self.__dataclass_fields__}
-
-
-def _crossing(f_hz: np.ndarray, y: np.ndarray, level: float) -> int | None:
-    """Index i of the first sample pair (i, i+1) where y falls through `level`."""
-    below = np.flatnonzero((y[:-1] >= level) & (y[1:] < level))
-    return int(below[0]) if below.size else None
-
-
-def _interpolate_log_f(f_hz: np.ndarray, y: np.ndarray, i: int, level: float) -> float:
-    t = (level - y[i]) / (y[i + 1] - y[i])
-    return float(np.exp(np.log(f_hz[i]) + t * (np.log(f_hz[i + 1]) - np.log(f_hz[i]))))
-
-
-def loop_metrics(f_hz: np.ndarray, open_loop: np.ndarray) -> LoopMetrics:
-    """Bandwidth, peaking, margins and crossover from L sampled on an ascending grid `f_hz` (Hz).
-
-    The grid must be fine enough to follow the phase (it is unwrapped along the grid).
-    """
-    f_hz = np.asarray(f_hz, dtype=float)
-    t_db = 20 * np.log10(np.abs(closed_loop_response(open_loop)))
-    l_db = 20 * np.log10(np.abs(open_loop))
-    phase = np.degrees(np.unwrap(np.angle(open_loop)))
-    # A loop with integrators and lags starts between -360 and 0 deg; angle() may have put a lowest
-    # bin just past -180 deg at +179 deg, which would shift every reading by a turn.
-    phase -= 360.0 * np.ceil(phase[0] / 360.0)
-    i = _crossing(f_hz, t_db, -3.0)
-    bandwidth = _interpolate_log_f(f_hz, t_db, i, -3.0) if i is not None else float("nan")
-    i = _crossing(f_hz, l_db, 0.0)
-    if i is None:
-        crossover, phase_margin = float("nan"), float("nan")
-    else:
-        crossover = _interpolate_log_f(f_hz, l_db, i, 0.0)
-        phase_margin = 180.0 + float(np.interp(np.log(crossover), np.log(f_hz[i : i + 2]), phase[i : i + 2]))
-    i = _crossing(f_hz, phase, -180.0)
-    if i is None:
-        gain_margin = float("inf")
-    else:
-        f180 = _interpolate_log_f(f_hz, phase, i, -180.0)
-        gain_margin = -float(np.interp(np.log(f180), np.log(f_hz[i : i + 2]), l_db[i : i + 2]))
-    return LoopMetrics(bandwidth, float(t_db.max()), gain_margin, phase_margin, crossover)

@@ -2,8 +2,8 @@
 # make test-socketcan: the drive emulator and the tuner on a real SocketCAN bus (vcan0), in a QEMU VM.
 #
 # The host kernel need not have CAN: a Debian 6.1 kernel (newest linux-image-6.1.0-*-amd64 apt knows)
-# boots under QEMU's TCG with a busybox initramfs (ci/socketcan/init), creates vcan0 and chroots into
-# this machine's root, shared read-only over 9p, where ci/socketcan/guest-test.sh runs candump, the
+# boots under QEMU's TCG with a busybox initramfs (.ci/socketcan/init), creates vcan0 and chroots into
+# this machine's root, shared read-only over 9p, where .ci/socketcan/guest-test.sh runs candump, the
 # emulated drive (scaled pacing) and `servo-tune tune`, with a CPU hog per guest core for the whole
 # tuning. Results come back through a second, writable 9p share: the run folder out/socketcan/<timestamp>/
 # (serial console, candump log, stderr of each process, the tuning report, the drive's counters). This

@@ -49,6 +49,7 @@ from dataclasses import dataclass
 import can
 import numpy as np
 
+from .bus import COB_VELOCITY_STREAM, STREAM_DECIMATIONS
 from .timing import VELOCITY_LOOP_HZ
 
 STREAM_SCALE_VELOCITY = 1e-4
@@ -65,11 +66,6 @@ FLAG_B_BIT = 15
 VALUE_A_SHIFT = 16
 VALUE_B_SHIFT = 40
 
-COB_VELOCITY_STREAM = 0x280
-"""TPDO2 base COB-ID (add the node id)."""
-COB_CURRENT_STREAM = 0x380
-"""TPDO3 base COB-ID (add the node id)."""
-ALLOWED_DECIMATIONS = (1, 2, 4, 8)
 
 _VALUE_MASK = np.uint64((1 << VALUE_BITS) - 1)
 _COUNTER_MASK = np.uint64(COUNTER_MODULO - 1)
@@ -77,8 +73,8 @@ _COUNTER_MASK = np.uint64(COUNTER_MODULO - 1)
 
 def check_decimation(decimation: int) -> int:
     """Return `decimation` if it is one of 1, 2, 4, 8, else raise ValueError."""
-    if isinstance(decimation, bool) or decimation not in ALLOWED_DECIMATIONS:
-        allowed = ", ".join(str(d) for d in ALLOWED_DECIMATIONS)
+    if isinstance(decimation, bool) or decimation not in STREAM_DECIMATIONS:
+        allowed = ", ".join(str(d) for d in STREAM_DECIMATIONS)
         raise ValueError(f"stream decimation must be one of {allowed} (got {decimation!r})")
     return int(decimation)
 
@@ -206,7 +202,9 @@ def decode_frames(
     return DecodedStream(tick, a, b, flag_a, flag_b, lost)
 
 
-def frames_from_messages(messages: Iterable[can.Message], node_id: int, cob_base: int = 0x280) -> np.ndarray:
+def frames_from_messages(
+    messages: Iterable[can.Message], node_id: int, cob_base: int = COB_VELOCITY_STREAM
+) -> np.ndarray:
     """Payloads (n, 8) uint8 of the classical base data frames with arbitration id cob_base + node_id."""
     if not 1 <= node_id <= 127:
         raise ValueError(f"CANopen node id must be in 1..127 (got {node_id})")

@@ -1,0 +1,214 @@
+"""What the drive and a host agree on over CAN: object addresses, units, COB-IDs and codes.
+
+The drive (node, firmware) and the tuner import these from here; the EDS (``dbc/servostar-emu.eds``)
+is generated from the same values. ``drive-model.md`` and the object dictionary's docstring describe
+the objects.
+"""
+
+from __future__ import annotations
+
+import math
+from dataclasses import dataclass
+
+# --- COB-ID bases (CiA 301 predefined connection set; add the node id) ---
+COB_NMT = 0x000
+COB_EMCY = 0x080
+COB_TPDO1 = 0x180  # statusword + velocity actual value, every 10 ms
+COB_RPDO1 = 0x200  # controlword + target velocity, from a host
+COB_VELOCITY_STREAM = 0x280  # TPDO2: counter, velocity error, velocity estimate at 4 kHz
+COB_CURRENT_STREAM = 0x380  # TPDO3: counter, current command, actual current
+COB_TPDO4 = 0x480  # not sent by this drive; another CiA 402 drive's fourth TPDO
+COB_SDO_TX = 0x580  # drive -> host
+COB_SDO_RX = 0x600  # host -> drive
+COB_HEARTBEAT = 0x700
+
+# --- identity and profile ---
+DEVICE_TYPE_CIA402_SERVO = 0x00020192
+"""0x1000: device profile 402 (low word), type servo drive (0x0002 in the high word)."""
+MODE_PROFILE_VELOCITY = 3
+"""0x6060 modes of operation: profile velocity, the only mode the drive runs."""
+
+STORE_SIGNATURE = int.from_bytes(b"save", "little")
+"""Value written to 0x1010 sub1 to store all parameters (the ASCII bytes "save" in bus order)."""
+RESTORE_SIGNATURE = int.from_bytes(b"load", "little")
+"""Value written to 0x1011 sub1 to restore all default parameters."""
+
+
+@dataclass(frozen=True)
+class ObjectAddress:
+    """Where an object lives: index, subindex and the parameter-table row it carries.
+
+    Attributes
+    ----------
+    index, subindex : int
+    parameter : str or None
+        Name of the parameter-table row, None for a standard or session object.
+    """
+
+    index: int
+    subindex: int
+    parameter: str | None = None
+
+    @property
+    def key(self) -> tuple[int, int]:
+        """(index, subindex): how the node's SDO handlers name the object."""
+        return (self.index, self.subindex)
+
+
+# Addresses of the standard and session objects, for the node and the host.
+DEVICE_TYPE = ObjectAddress(0x1000, 0)
+ERROR_REGISTER = ObjectAddress(0x1001, 0)
+MANUFACTURER_DEVICE_NAME = ObjectAddress(0x1008, 0)
+MANUFACTURER_HARDWARE_VERSION = ObjectAddress(0x1009, 0)
+MANUFACTURER_SOFTWARE_VERSION = ObjectAddress(0x100A, 0)
+STORE_PARAMETERS = ObjectAddress(0x1010, 1)
+RESTORE_DEFAULT_PARAMETERS = ObjectAddress(0x1011, 1)
+CONSUMER_HEARTBEAT_TIME = ObjectAddress(0x1016, 1)
+PRODUCER_HEARTBEAT_TIME = ObjectAddress(0x1017, 0)
+IDENTITY_VENDOR_ID = ObjectAddress(0x1018, 1)
+IDENTITY_PRODUCT_CODE = ObjectAddress(0x1018, 2)
+IDENTITY_REVISION = ObjectAddress(0x1018, 3)
+IDENTITY_SERIAL = ObjectAddress(0x1018, 4)
+ERROR_CODE = ObjectAddress(0x603F, 0)
+CONTROLWORD = ObjectAddress(0x6040, 0)
+STATUSWORD = ObjectAddress(0x6041, 0)
+MODES_OF_OPERATION = ObjectAddress(0x6060, 0)
+MODES_OF_OPERATION_DISPLAY = ObjectAddress(0x6061, 0)
+VELOCITY_ACTUAL_VALUE = ObjectAddress(0x606C, 0)
+CURRENT_ACTUAL_VALUE = ObjectAddress(0x6078, 0)
+MAX_PROFILE_VELOCITY = ObjectAddress(0x607F, 0)
+TARGET_VELOCITY = ObjectAddress(0x60FF, 0)
+SESSION_COMMAND = ObjectAddress(0x2100, 1)
+SESSION_STATE = ObjectAddress(0x2100, 2)
+SESSION_OWNER = ObjectAddress(0x2100, 3)
+EXCITATION_COMMAND = ObjectAddress(0x2110, 1)
+EXCITATION_RUNNING = ObjectAddress(0x2110, 2)
+EXCITATION_END_REASON = ObjectAddress(0x2110, 3)
+EXCITATION_START_TICK = ObjectAddress(0x2110, 4)
+STREAM_ENABLE = ObjectAddress(0x2120, 1)
+STREAM_DECIMATION = ObjectAddress(0x2120, 2)
+STREAM_INCLUDE_CURRENT = ObjectAddress(0x2120, 3)
+STREAM_FRAMES_SENT = ObjectAddress(0x2120, 4)
+STREAM_FRAMES_LOST = ObjectAddress(0x2120, 5)
+STREAM_START_TICK = ObjectAddress(0x2120, 6)
+STREAM_SEND_WAITS = ObjectAddress(0x2120, 7)
+STREAM_SEND_WAIT_MS = ObjectAddress(0x2120, 8)
+DRIVE_STATUS_STATE = ObjectAddress(0x2130, 1)
+DRIVE_STATUS_FAULTS = ObjectAddress(0x2130, 2)
+DRIVE_STATUS_TICK = ObjectAddress(0x2130, 3)
+DRIVE_STATUS_LAST_ERROR = ObjectAddress(0x2130, 4)
+
+PARAMETER_INDICES = range(0x2000, 0x2100)
+"""Where the parameter table's records live (one RECORD per group)."""
+
+
+# --- the host watchdog (0x1016 sub 1) ---
+def consumer_heartbeat_entry(producer_id: int, time_ms: int) -> int:
+    """The 0x1016 sub-entry that watches node `producer_id` with timeout `time_ms` (0 = off)."""
+    if not 0 <= producer_id <= 0xFF or not 0 <= time_ms <= 0xFFFF:
+        raise ValueError("producer id must fit 8 bits and the time 16 bits")
+    return (producer_id << 16) | time_ms
+
+
+def split_consumer_heartbeat_entry(entry: int) -> tuple[int, int]:
+    """(producer node id, time in ms) of a 0x1016 sub-entry."""
+    return (entry >> 16) & 0xFF, entry & 0xFFFF
+
+
+# --- the commissioning session (0x2100) ---
+SESSION_CLOSED, SESSION_OPEN = 0, 1  # sub 2, state
+SESSION_CMD_NONE, SESSION_CMD_OPEN, SESSION_CMD_COMMIT, SESSION_CMD_ABORT = 0, 1, 2, 3  # sub 1
+
+# --- the current setpoint filters: records filter1..filter4 (0x2011..0x2014) ---
+N_FILTER_SLOTS = 4
+
+# --- the stream (0x2120) ---
+STREAM_DECIMATIONS = (1, 2, 4, 8)
+"""Allowed 0x2120 sub 2 values: every d-th velocity tick is streamed."""
+
+# --- drive state (0x2130 sub 1), fault bits (sub 2), excitation end reasons (0x2110 sub 3) ---
+STATE_DISABLED, STATE_ENABLED, STATE_FAULT = 0, 1, 2
+DRIVE_STATE_NAMES = {STATE_DISABLED: "disabled", STATE_ENABLED: "enabled", STATE_FAULT: "fault"}
+
+FAULT_OVERSPEED = 1
+FAULT_CURRENT_CLAMP = 2
+FAULT_BAD_STATE = 4
+FAULT_HOST_HEARTBEAT = 8
+FAULT_NAMES = {
+    FAULT_OVERSPEED: "overspeed",
+    FAULT_CURRENT_CLAMP: "current_clamp_time",
+    FAULT_BAD_STATE: "bad_plant_state",
+    FAULT_HOST_HEARTBEAT: "host_heartbeat_lost",
+}
+"""Latched fault bits, as the bit mask in 0x2130 sub 2 -> name."""
+
+EXC_END_NONE = 0
+EXC_END_COMPLETE = 1  # a chirp reached its end
+EXC_END_DURATION = 2  # excitation.max_duration_s
+EXC_END_LIMIT = 3  # velocity limit exceeded or current command clamped
+EXC_END_STOPPED = 4  # stopped by command, disable or fault
+EXCITATION_END_NAMES = {
+    EXC_END_NONE: "none",
+    EXC_END_COMPLETE: "complete",
+    EXC_END_DURATION: "max_duration",
+    EXC_END_LIMIT: "limit",
+    EXC_END_STOPPED: "stopped",
+}
+"""0x2110 sub 3 code -> why the excitation ended."""
+
+# --- CiA 402 device control: states, statusword patterns (0x6041), controlword bits (0x6040) ---
+SWITCH_ON_DISABLED = "SWITCH ON DISABLED"
+READY_TO_SWITCH_ON = "READY TO SWITCH ON"
+SWITCHED_ON = "SWITCHED ON"
+OPERATION_ENABLED = "OPERATION ENABLED"
+QUICK_STOP_ACTIVE = "QUICK STOP ACTIVE"
+FAULT = "FAULT"
+
+STATUSWORD_PATTERNS = {
+    SWITCH_ON_DISABLED: 0x0040,
+    READY_TO_SWITCH_ON: 0x0021,
+    SWITCHED_ON: 0x0023,
+    OPERATION_ENABLED: 0x0027,
+    QUICK_STOP_ACTIVE: 0x0007,
+    FAULT: 0x0008,
+}
+STATUS_REMOTE = 1 << 9
+STATUS_WARNING = 1 << 7
+STATUS_TARGET_REACHED = 1 << 10
+STATUS_INTERNAL_LIMIT = 1 << 11
+VOLTAGE_ENABLED = 1 << 4
+
+CW_FAULT_RESET = 1 << 7
+# controlword commands a host sends (CiA 402 device control; the drive decodes them by their bits)
+CW_DISABLE_VOLTAGE = 0x00  # to SWITCH ON DISABLED (power stage off)
+CW_SHUTDOWN = 0x06  # to READY TO SWITCH ON
+CW_SWITCH_ON = 0x07  # to SWITCHED ON
+CW_ENABLE_OPERATION = 0x0F  # to OPERATION ENABLED
+
+# --- velocity units on the bus (0x606C, 0x607F, 0x60FF) ---
+BUS_ENCODER_COUNTS = 2**20
+BUS_VELOCITY_PERIOD_S = 250e-6
+VELOCITY_UNIT_RAD_S = 2.0 * math.pi / BUS_ENCODER_COUNTS / BUS_VELOCITY_PERIOD_S
+"""One bus velocity unit in rad/s: one increment of 2^20 per 250 us (S300 convention)."""
+_INT32_RANGE = (-(2**31), 2**31 - 1)
+
+
+def velocity_to_bus(rad_s: float) -> int:
+    """Velocity in rad/s -> bus velocity units (increments of 2^20/rev per 250 us), rounded.
+
+    Raises
+    ------
+    ValueError
+        If the velocity is not finite or does not fit INTEGER32.
+    """
+    if not math.isfinite(rad_s):
+        raise ValueError(f"velocity {rad_s!r} is not finite")
+    units = round(rad_s / VELOCITY_UNIT_RAD_S)
+    if not _INT32_RANGE[0] <= units <= _INT32_RANGE[1]:
+        raise ValueError(f"velocity {rad_s:g} rad/s does not fit INTEGER32 bus units")
+    return int(units)
+
+
+def velocity_from_bus(units: int) -> float:
+    """Bus velocity units -> rad/s."""
+    return int(units) * VELOCITY_UNIT_RAD_S
