@@ -98,10 +98,10 @@ def run_session(
 
 def _print_result(report: dict, as_json: bool) -> None:
     from .report import console_table
-    from .report_json import to_json_safe
+    from .report_json import dumps
 
     if as_json:
-        print(json.dumps(to_json_safe(report), indent=2))
+        print(dumps(report, indent=2))  # the same strict JSON as report.json
         return
     console.print(console_table(report))
     for message in report.get("messages", []):
