@@ -243,14 +243,15 @@ def test_a_lossy_measurement_measured_again_is_skipped_as_live(base, tmp_path):
     live, lines = base
     first, last = longest_windows(lines)[0]  # the open loop, from stream on to stream off
     stream = rows(lines[first:last], STREAM)
-    gone = {first + i for i in stream[200:1200]}
+    middle = len(stream) // 2  # inside the measurement however long the stream ran before the excitation
+    gone = {first + i for i in stream[middle - 500 : middle + 500]}
     lossy = [x for k, x in enumerate(lines[first : last + 1], start=first) if k not in gone]
     code, out, err = replay_lines([*lines[:first], *lossy, *lines[first:]], tmp_path / "repeated.log")
     assert code == 0, err
     replayed = json.loads(out)
     assert replayed["result"] == live["result"]
     skipped = [m for m in replayed["replay"]["measurements"] if m["skipped"]]
-    assert len(skipped) == 1 and skipped[0]["lost"] >= 1000 and "measured again" in skipped[0]["skipped"]
+    assert len(skipped) == 1 and skipped[0]["lost"] == 1000 and "measured again" in skipped[0]["skipped"]
 
 
 def test_a_dropped_sdo_frame_is_refused_with_its_line(base, tmp_path):
