@@ -151,14 +151,6 @@ def rounding_bound(spec: FilterSpec, f: np.ndarray | float, h: np.ndarray | comp
 # (test_object_dictionary.py::test_eds_publishes_the_contract_tables).
 def test_tables_match_contract() -> None:
     assert set(FIELD_RANGES) == set(FILTER_FIELDS)
-    assert FIELDS_USED == {
-        "off": (),
-        "lag1": ("fZ", "fP"),
-        "lag2": ("fZ", "fP", "DZ", "DP"),
-        "notch": ("fN", "Dz", "Dp"),
-        "lowpass1": ("fP",),
-        "lowpass2": ("fP", "DP"),
-    }
     default = FilterSpec()
     assert default.type == "off"
     validate_filter(default)
@@ -175,6 +167,17 @@ def test_unused_fields_do_not_matter(spec: FilterSpec, data: st.DataObject) -> N
     b2, a2 = continuous_tf(other)
     np.testing.assert_array_equal(b1, b2)
     np.testing.assert_array_equal(a1, a2)
+
+
+@pytest.mark.parametrize("filter_type", FILTER_TYPES)
+def test_every_used_field_changes_the_filter(filter_type: str) -> None:
+    # FIELDS_USED names each field the type's response reads (and "off" none): changing one changes it
+    f_hz = np.geomspace(1.0, 1900.0, 400)
+    base = FilterSpec(filter_type, fZ=146.0, fP=74.0, DZ=0.5, DP=0.4, fN=300.0, Dz=0.05, Dp=0.5)
+    response = discrete_response(base, f_hz, TS)
+    for name in FIELDS_USED[filter_type]:
+        changed = discrete_response(base.with_changes(**{name: 1.3 * getattr(base, name)}), f_hz, TS)
+        assert not np.allclose(changed, response), f"{filter_type}: {name} is listed as used, changes nothing"
 
 
 # --------------------------------------------------------------------------- continuous prototype
