@@ -154,7 +154,7 @@ def frf_and_fit_time(repeats: int = 5) -> dict:
         measurement = estimate(capture)
         frf_s.append(time.perf_counter() - start)
         start = time.perf_counter()
-        plan = plan_tuning(measurement, kp, motor, 1.0, backup)
+        plan = plan_tuning(measurement, kp, motor, 1.0, backup, "paper")  # the paper's analysis is timed
         fit_s.append(time.perf_counter() - start)
     assert measurement is not None and plan is not None
     f = measurement.freq_hz
@@ -163,8 +163,11 @@ def frf_and_fit_time(repeats: int = 5) -> dict:
     assert capture.lost == 0 and measurement.samples_filled == 0
     assert measurement.periods_used == capture.periods - 1
     assert coherence > 0.9, f"median coherence 10 Hz..1 kHz {coherence:.3f}"
-    assert plan.choice.order in ("lag1", "lag2"), f"filter choice {plan.choice.order}: {plan.choice.reason}"
-    assert plan.lead is not None and 50.0 < plan.lead.fZ < 100.0, plan.lead  # f_AR = 74 Hz
+    paper = plan.analysis
+    assert paper is not None
+    choice = paper.choice
+    assert choice.order in ("lag1", "lag2"), f"filter choice {choice.order}: {choice.reason}"
+    assert paper.lead is not None and 50.0 < paper.lead.fZ < 100.0, paper.lead  # f_AR = 74 Hz
     result = plan.result
     assert math.isfinite(result.Kp) and result.Kp > 0 and result.Tn >= 0, result
     frf, fit = statistics.median(frf_s), statistics.median(fit_s)
@@ -183,10 +186,10 @@ def frf_and_fit_time(repeats: int = 5) -> dict:
         "total_s_median": frf + fit,
         "samples_per_s_frf": capture.tick.size / frf,
         "coherence_median": coherence,
-        "filter_order": plan.choice.order,
-        "hf_filter": plan.hf_filter.type if plan.hf_filter is not None else None,
-        "lead_fZ_hz": plan.lead.fZ,
-        "lead_fP_hz": plan.lead.fP,
+        "filter_order": paper.choice.order,
+        "hf_filter": paper.hf_filter.type if paper.hf_filter is not None else None,
+        "lead_fZ_hz": paper.lead.fZ,
+        "lead_fP_hz": paper.lead.fP,
         "Kp": result.Kp,
         "Tn_s": result.Tn,
     }

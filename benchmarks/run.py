@@ -1,7 +1,9 @@
 """``make bench``: the tuning suite and the speed figures; prints tables, writes benchmarks/results/.
 
-- the tuning suite: every strategy (paper, optimal, inertia) on every plant of ``plants/`` through the
-  full session over the virtual bus, several sessions each (medians);
+- the tuning suite: every strategy (robust, the default; paper; inertia) on every plant of ``plants/``
+  through the full session over the virtual bus, several sessions each (medians), beside the reference
+  of ``benchmarks.reference`` (the widest robust PI + lag2 with perfect knowledge, cached) and the
+  ratio of the verified bandwidth to it;
 - free-running real-time factor (drive s per wall s, one core, no CAN) on the default plant with all four
   filter slots active and PRBS excitation on; the median of several runs, and the ratio to a bare loop;
 - real-time pacing held for a while (default 60 s): tick-chunk overruns and start-lateness percentiles;
@@ -160,8 +162,9 @@ def can_stream(duration_s: float) -> dict:
     }
 
 
-# The suite of plants (issue 7); the friction plant is measured at a velocity offset, and once more
-# at standstill to show what the nonlinearity does to the measurement.
+# The suite of plants (issue 7), every session with no flags (the friction plant's regime is the
+# session's own finding); the paper strategy once more forced to standstill on the friction plant, to
+# show what the nonlinearity does to a measurement there.
 SUITE = (
     ("rigid-motor", {}),
     ("two-mass-1to1-stiff", {}),
@@ -169,10 +172,49 @@ SUITE = (
     ("two-mass-1to48", {}),
     ("montech-belt", {}),
     ("three-mass-chain", {}),
-    ("two-mass-1to5-friction-backlash", {"velocity_offset": 20.0}),
+    ("two-mass-1to5-friction-backlash", {}),
     ("stiff-1khz-resonance", {}),
 )
 STANDSTILL = ("two-mass-1to5-friction-backlash", {"velocity_offset": 0.0})
+
+
+JUDGEMENT_TOLERANCE_DB = 0.05
+
+
+def exact_judgement(stem: str, result: dict) -> dict:
+    """The written tuning on the exact discrete loop of the plant's linear part and of its 4 truly
+    varied plants (``reference.rule_plants``), on the reference's grid: the issue's judgement."""
+    from drive_emulator.contract.filters import FilterSpec
+    from tuner_host.rule import PEAKING_SLACK_DB
+    from tuner_host.search import assess_design
+
+    from .reference import PEAKING_DB, grid, plant_matrix
+
+    filters = tuple(FilterSpec().with_changes(**f) for f in result.get("filters", []))
+    f = grid()
+    G = plant_matrix(load_plant(ROOT / "plants" / f"{stem}.toml"), f)
+    judged = assess_design(f, G, float(result["Kp"]), float(result["Tn"]), filters, PEAKING_DB)
+    return {
+        "nominal_peaking_db": float(judged.peaking_db[0]),
+        "worst_variant_peaking_db": float(np.max(judged.peaking_db[1:])),
+        "bandwidth_hz": judged.bandwidth_hz,
+        # the design was made on measured data: a few hundredths of a dB over the limits is measurement
+        "keeps_rule": bool(
+            np.all(judged.stable)
+            and judged.peaking_db[0] <= PEAKING_DB + JUDGEMENT_TOLERANCE_DB
+            and np.max(judged.peaking_db[1:]) <= PEAKING_DB + PEAKING_SLACK_DB + JUDGEMENT_TOLERANCE_DB
+        ),
+    }
+
+
+def disturbance(stem: str, report: dict) -> dict:
+    """Dip and recovery of the written tuning after a rated load-torque step (``benchmarks.disturbance``)."""
+    from .disturbance import load_step_response
+
+    params = report.get("after_params")
+    if not params:
+        return {}
+    return load_step_response(ROOT / "plants" / f"{stem}.toml", params)
 
 
 def tuning_run(stem: str, strategy: str, options: dict) -> dict:
@@ -224,6 +266,8 @@ def _median(values: list) -> float:
 
 def tuning_matrix(runs: int, strategies: tuple[str, ...], log=print) -> list[dict]:
     """Every strategy on every plant of the suite, `runs` sessions each: one row per case (medians)."""
+    from .reference import reference_bandwidth_hz
+
     rows = []
     cases = [(stem, strategy, options) for stem, options in SUITE for strategy in strategies]
     cases.append((*STANDSTILL[:1], "paper", STANDSTILL[1]))
@@ -234,6 +278,10 @@ def tuning_matrix(runs: int, strategies: tuple[str, ...], log=print) -> list[dic
         last = reports[-1]
         result = last.get("result") or {}
         robustness = (last.get("strategy") or {}).get("robustness") or {}
+        reference = reference_bandwidth_hz(stem)
+        verified_bw = _median([v.get("bandwidth_hz") for v in verified])
+        exact = exact_judgement(stem, result) if result else {}
+        load_step = disturbance(stem, last)
         row = {
             "plant": stem + (" (standstill)" if (stem, options) == STANDSTILL else ""),
             "strategy": strategy,
@@ -246,7 +294,14 @@ def tuning_matrix(runs: int, strategies: tuple[str, ...], log=print) -> list[dic
                 [(r.get("predicted") or {}).get("bandwidth_hz") for r in reports]
             ),
             "robust_worst_peaking_db": robustness.get("worst_peaking_db"),
-            "verified_bandwidth_hz": _median([v.get("bandwidth_hz") for v in verified]),
+            "verified_bandwidth_hz": verified_bw,
+            "reference_bandwidth_hz": reference,
+            "ratio_to_reference": verified_bw / reference,
+            "search_s": _median(
+                [((r.get("strategy") or {}).get("robust") or {}).get("search_s") for r in reports]
+            ),
+            "exact": exact,
+            "load_step": load_step,
             "verified_peaking_db": _median([v.get("peaking_db") for v in verified]),
             "gain_margin_db": _median([v.get("gain_margin_db") for v in verified]),
             "phase_margin_deg": _median([v.get("phase_margin_deg") for v in verified]),
@@ -267,6 +322,10 @@ def tuning_matrix(runs: int, strategies: tuple[str, ...], log=print) -> list[dic
     return rows
 
 
+def _number(value: float | None, spec: str) -> str:
+    return "-" if value is None or not math.isfinite(value) else format(value, spec)
+
+
 def matrix_table(rows: list[dict]) -> list[str]:
     """The suite as a plain-text table (also pasted into the README)."""
     head = (
@@ -276,11 +335,18 @@ def matrix_table(rows: list[dict]) -> list[str]:
         "pred Hz",
         "robust dB",
         "bw Hz",
+        "ref Hz",
+        "ratio",
+        "exact dB",
+        "var dB",
+        "dip rad/s",
+        "recover ms",
         "peak dB",
         "GM dB",
         "PM deg",
         "overshoot %",
         "settle ms",
+        "search s",
         "drive s",
         "wall s",
         "outcome",
@@ -297,11 +363,21 @@ def matrix_table(rows: list[dict]) -> list[str]:
                 f"{r['predicted_bandwidth_hz']:.1f}",
                 "-" if r["robust_worst_peaking_db"] is None else f"{r['robust_worst_peaking_db']:.2f}",
                 f"{r['verified_bandwidth_hz']:.1f}",
+                f"{r['reference_bandwidth_hz']:.1f}",
+                f"{r['ratio_to_reference']:.2f}",
+                _number(r["exact"].get("nominal_peaking_db"), ".2f"),
+                _number(r["exact"].get("worst_variant_peaking_db"), ".2f")
+                + ("" if r["exact"].get("keeps_rule", True) else "!"),
+                _number(r["load_step"].get("dip_rad_s"), ".1f"),
+                "never"
+                if r["load_step"] and r["load_step"].get("recovery_s") is None
+                else _number(1e3 * r["load_step"]["recovery_s"] if r["load_step"] else None, ".0f"),
                 f"{r['verified_peaking_db']:.2f}",
                 f"{r['gain_margin_db']:.1f}",
                 f"{r['phase_margin_deg']:.0f}",
                 f"{r['overshoot_pct']:.1f}",
                 f"{r['settling_time_s'] * 1e3:.0f}",
+                "-" if math.isnan(r["search_s"]) else f"{r['search_s']:.2f}",
                 f"{r['drive_time_s']:.1f}",
                 f"{r['wall_s']:.1f}",
                 "/".join(outcomes) + (f" ({len(r['outcomes'])} runs)" if len(r["outcomes"]) > 1 else ""),
@@ -383,8 +459,9 @@ def log_parsing_and_prbs(lines_n: int = 200_000, repeats: int = 5) -> dict:
 
 
 def main() -> int:
-    from tuner_host.procedure import STRATEGIES
+    from tuner_host.strategies import STRATEGIES
 
+    from .evaluator_bench import designs_per_second
     from .perf import frf_and_fit_time, long_realtime_run
     from .replay_scaling import measure as replay_scaling
 
@@ -418,6 +495,8 @@ def main() -> int:
     parsing = log_parsing_and_prbs()
     print("FRF and fit of a 60 s capture ...", flush=True)
     analysis = frf_and_fit_time()
+    print("loop evaluator: designs per second ...", flush=True)
+    evaluator = designs_per_second()
     # The long real-time run (a subprocess, about 0.5 core) runs alongside the tuning sessions.
     print(
         f"real-time run of {args.long_s:g} s for the peak memory, in a subprocess alongside ...", flush=True
@@ -454,6 +533,7 @@ def main() -> int:
         "stream_decoding": decoding,
         "log_parsing_and_prbs": parsing,
         "frf_and_fit_60s": analysis,
+        "evaluator": evaluator,
         "long_realtime": long_run,
         "replay_scaling": replay_scaling(tuple(float(s) for s in args.replay_gb.split(",") if s))
         if args.replay_gb
@@ -505,6 +585,16 @@ def main() -> int:
             "FRF / fit + PI design, 60 s capture (median)",
             f"{analysis['frf_s_median'] * 1e3:.0f} / {analysis['fit_s_median'] * 1e3:.0f} ms",
             f"{analysis['samples']} samples, {analysis['bins']} bins (paper strategy's analysis)",
+        ),
+        (
+            "loop evaluator: designs per second (5 plants, median)",
+            f"{evaluator['n1000']['designs_per_s']} / {evaluator['n2000']['designs_per_s']}",
+            f"1000 / 2000 bins, per CPU second of one core; {evaluator['designs']} PI + lag2 + notch designs",
+        ),
+        (
+            "robust default: search time per session (median over the suite)",
+            f"{_median([r['search_s'] for r in matrix if r['strategy'] == 'robust']):.2f} s",
+            "CPU time of the search in the session (report strategy.robust.search_s)",
         ),
         (
             f"peak memory, {long_run['duration_s'] / 60:.0f}-minute real-time run",

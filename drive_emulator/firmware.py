@@ -3,7 +3,8 @@
 Like a real servo it keeps three things apart:
 
 - configuration: the parameter table (``params``), changed only through validated writes;
-- command: enable / disable, fault reset, velocity command, excitation start / stop;
+- command: enable / disable, fault reset, velocity command, excitation start / stop, and the
+  diagnostic load torque (``set_load_torque``);
 - status: ``status()``, a consistent snapshot (state, latched faults, time, signals).
 
 ``run(n)`` advances the fixed steps; every public method holds one lock, so a CAN node or a pacing
@@ -32,6 +33,7 @@ from .params import (
     N_MULTISINE_LIST,
     DeviceStateError,
     ParameterError,
+    ParameterRangeError,
     ParameterStore,
     Value,
     parameter_table,
@@ -247,9 +249,10 @@ class Firmware:
                 self._si[k.SI_STATE] = bus.STATE_ENABLED
 
     def disable(self) -> None:
-        """Switch the power stage off (the motor coasts) and stop any excitation."""
+        """Switch the power stage off (the motor coasts), stop any excitation, clear the load torque."""
         with self._lock:
             self._stop_excitation(bus.EXC_END_STOPPED)
+            self._cfg[k.CFG_LOAD_TORQUE] = 0.0
             if self._si[k.SI_STATE] == bus.STATE_ENABLED:
                 self._si[k.SI_STATE] = bus.STATE_DISABLED
                 self._reset_controllers()
@@ -271,6 +274,7 @@ class Firmware:
             self._stop_excitation(bus.EXC_END_STOPPED)
             self._si[k.SI_STATE] = bus.STATE_FAULT
             self._si[k.SI_FAULTS] |= fault_bit
+            self._cfg[k.CFG_LOAD_TORQUE] = 0.0
             self._reset_controllers()
         self._notify("fault")
         if was_exciting:
@@ -286,6 +290,49 @@ class Firmware:
                 )
             self._velocity_command = float(velocity)
             self._cfg[k.CFG_V_CMD] = velocity
+
+    @property
+    def peak_torque_nm(self) -> float:
+        """The motor's peak torque kt * i_max, Nm: the bound of the diagnostic load torque."""
+        return self.plant.motor.kt * self.plant.motor.i_max
+
+    @property
+    def load_torque_nm(self) -> float:
+        """The diagnostic load torque in force, Nm (0 after a disable, a fault or a host watchdog trip)."""
+        with self._lock:
+            return float(self._cfg[k.CFG_LOAD_TORQUE])
+
+    def set_load_torque(self, torque_nm: float) -> None:
+        """Apply an external torque at the load (the last mass of the chain; the motor of a rigid plant).
+
+        A diagnostic for disturbance rejection: it acts in the plant integration at every current step,
+        beside the backlash and friction torques, whatever the drive's state, positive in the direction of
+        positive velocity (a braking load is negative). Disabling the drive, a fault or the host watchdog
+        clears it, so that it does not keep pushing a machine nobody controls.
+
+        Raises
+        ------
+        ParameterRangeError
+            If the torque is not finite or its magnitude exceeds the motor's peak torque kt * i_max.
+        CommandError
+            A non-zero torque while a fault is latched.
+        """
+        with self._lock:
+            peak = self.peak_torque_nm
+            torque = float(torque_nm)
+            if not math.isfinite(torque) or abs(torque) > peak:
+                raise ParameterRangeError(
+                    "load_torque.torque",
+                    f"load_torque.torque = {torque:g} Nm is out of range [-{peak:g}, {peak:g}] Nm "
+                    "(the motor's peak torque kt * i_max)",
+                    None if not math.isfinite(torque) else torque > 0.0,
+                )
+            if torque != 0.0 and self._si[k.SI_STATE] == bus.STATE_FAULT:
+                raise CommandError(
+                    f"cannot apply a load torque: fault latched ({', '.join(self._fault_names())}); "
+                    "clear it first"
+                )
+            self._cfg[k.CFG_LOAD_TORQUE] = torque
 
     def start_excitation(self) -> ExcitationSequence:
         """Start the excitation the parameters describe; return its sequence.

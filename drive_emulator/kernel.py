@@ -51,7 +51,8 @@ CFG_EXC_AT_CURRENT = 13  # 0: at the velocity command, 1: at the current command
 CFG_EXC_END = 14
 CFG_EXC_MAX_TICKS = 15
 CFG_FRICTION_ITERATIONS = 16
-N_CFG = 17
+CFG_LOAD_TORQUE = 17  # diagnostic external torque on the last mass (the load), Nm; a fault clears it
+N_CFG = 18
 
 # float state vector
 S_COUNTS_PREV = 0  # previous quantised motor position, counts
@@ -120,8 +121,11 @@ def _chain_advance(x: float, coef: np.ndarray, fstate: np.ndarray) -> float:
 
 
 @numba.njit(cache=True)
-def _fault(code: int, si: np.ndarray, s: np.ndarray, x: np.ndarray, fstate: np.ndarray) -> None:
-    """Latch a fault: the power stage turns off at once and the excitation stops."""
+def _fault(
+    code: int, si: np.ndarray, s: np.ndarray, x: np.ndarray, fstate: np.ndarray, cfg: np.ndarray
+) -> None:
+    """Latch a fault: the power stage turns off at once, the excitation stops and the diagnostic load
+    torque is cleared (it must not keep pushing a machine that has lost its control)."""
     si[SI_STATE] = STATE_FAULT
     si[SI_FAULTS] |= code
     if si[SI_EXC_ON] != 0:
@@ -134,6 +138,7 @@ def _fault(code: int, si: np.ndarray, s: np.ndarray, x: np.ndarray, fstate: np.n
     s[S_I_REF] = 0.0
     fstate[:, :] = 0.0
     x[0] = 0.0
+    cfg[CFG_LOAD_TORQUE] = 0.0
 
 
 @numba.njit(cache=True, nogil=True)  # nogil: the CAN threads keep running meanwhile
@@ -163,7 +168,8 @@ def run_ticks(
     Parameters
     ----------
     x : plant state [i, theta_0.., omega_0..] (A, rad, rad/s), advanced in place
-    ad, bu, bt : per-mode discrete plant matrices at Ts_i (``dynamics.DiscreteModes``)
+    ad, bu, bt : per-mode discrete plant matrices at Ts_i (``dynamics.DiscreteModes``); bt maps the
+        external torques on the masses (backlash offsets, friction, the diagnostic load torque)
     gap_coupling, gap_half, gap_stiffness : couplings with backlash, half their gap (rad), stiffness (Nm/rad)
     friction_mass, friction_torque : masses with Coulomb friction and its level (Nm)
     coef, fstate : filter chain, (slots, 5) coefficients [b0 b1 b2 a1 a2] and (slots, 2) states
@@ -249,10 +255,10 @@ def run_ticks(
         si[SI_REC_POS] += 1
         # --- protection
         if si[SI_STATE] != STATE_FAULT and abs(v) > cfg[CFG_OVERSPEED]:
-            _fault(FAULT_OVERSPEED, si, s, x, fstate)
+            _fault(FAULT_OVERSPEED, si, s, x, fstate, cfg)
         elif enabled:
             if si[SI_CLAMP_RUN] > cfg[CFG_CLAMP_TICKS]:
-                _fault(FAULT_CURRENT_CLAMP, si, s, x, fstate)
+                _fault(FAULT_CURRENT_CLAMP, si, s, x, fstate, cfg)
             elif si[SI_EXC_ON] != 0 and (abs(v) > cfg[CFG_V_LIMIT] or clamped):
                 si[SI_EXC_ON] = 0
                 si[SI_EXC_END] = EXC_END_LIMIT
@@ -284,6 +290,9 @@ def run_ticks(
                     offset_torque = gap_stiffness[j] * gap_half[j] * (1.0 if twist > 0.0 else -1.0)
                     tau[c] += offset_torque
                     tau[c + 1] -= offset_torque
+            load_torque = cfg[CFG_LOAD_TORQUE]
+            if load_torque != 0.0:  # skipped at 0: the loop stays bit-identical without the diagnostic
+                tau[n_mass - 1] += load_torque
             a_m = ad[mode]
             bu_m = bu[mode]
             bt_m = bt[mode]
@@ -327,7 +336,7 @@ def run_ticks(
         if not finite:
             # the state cannot be continued: latch the fault and restart the plant at rest
             if si[SI_STATE] != STATE_FAULT:
-                _fault(FAULT_BAD_STATE, si, s, x, fstate)
+                _fault(FAULT_BAD_STATE, si, s, x, fstate, cfg)
             x[:] = 0.0
             s[S_COUNTS_PREV] = 0.0
         si[SI_TICK] += 1

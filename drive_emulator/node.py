@@ -14,7 +14,8 @@ module adds what a servo drive does on top:
 - a heartbeat consumer (0x1016) for the commissioning host, on exactly 0x700 + producer with one data
   byte: when its heartbeat stops, the drive stops the stream, and if it is enabled, exciting or in a
   commissioning session, it stops the excitation, restores the session's snapshot, disables and
-  latches the fault ``host_heartbeat_lost`` (EMCY 0x8130);
+  latches the fault ``host_heartbeat_lost`` (EMCY 0x8130); the diagnostic load torque (0x2140) is
+  cleared in any state;
 - the commissioning session (0x2100): open (only with the watchdog armed, and not while one is open)
   snapshots the tunable parameters and makes the 0x1016 producer its owner (sub 3), who alone the
   watchdog then watches (0x1016 is locked); commit keeps, abort restores;
@@ -35,6 +36,7 @@ from __future__ import annotations
 import contextlib
 import json
 import logging
+import math
 import os
 import struct
 import tempfile
@@ -46,6 +48,7 @@ from pathlib import Path
 
 import can
 import canopen
+import numpy as np
 from canopen.network import MessageListener
 from canopen.nmt import NmtSlave
 from canopen.sdo import SdoAbortedError, SdoServer
@@ -65,7 +68,13 @@ from .contract import bus
 from .contract.bus import velocity_from_bus, velocity_to_bus
 from .contract.stream import frame_bits_worst_case, pack_current_frames, pack_velocity_frames, stream_bus_load
 from .firmware import CommandError, DriveStatus, Firmware
-from .object_dictionary import build_object_dictionary, decode_value, encode_value, parameter_addresses
+from .object_dictionary import (
+    build_object_dictionary,
+    decode_value,
+    encode_value,
+    parameter_addresses,
+    shortest_real32,
+)
 from .params import (
     DeviceStateError,
     ParameterError,
@@ -477,6 +486,10 @@ class DriveNode:
         r[bus.DRIVE_STATUS_FAULTS.key] = lambda: fw.status().fault_bits
         r[bus.DRIVE_STATUS_TICK.key] = lambda: fw.status().tick & 0xFFFFFFFF
         r[bus.DRIVE_STATUS_LAST_ERROR.key] = lambda: self._last_error[:255] or "none"
+        r[bus.LOAD_TORQUE.key] = lambda: fw.load_torque_nm
+        w[bus.LOAD_TORQUE.key] = self._write_load_torque
+        r[bus.LOAD_TORQUE_LIMIT.key] = lambda: fw.peak_torque_nm
+        r[bus.LOAD_TORQUE_MASS.key] = lambda: fw.plant.n_masses - 1
 
     def _on_read(self, index: int, subindex: int, od: object) -> object | None:
         spec = self._params_at.get((index, subindex))
@@ -511,6 +524,16 @@ class DriveNode:
 
     def _set_parameters(self, changes: dict) -> None:
         self.firmware.set_parameters(changes)
+
+    def _write_load_torque(self, raw: object) -> None:
+        torque = shortest_real32(float(raw))  # the decimal the host meant, as for REAL32 parameters
+        peak = self.firmware.peak_torque_nm
+        if np.float32(abs(torque)) == np.float32(peak):
+            torque = math.copysign(peak, torque)  # the limit as read back in REAL32 (sub 2) is allowed
+        if torque != 0.0 and self.firmware.status().state != "enabled":
+            # over the bus only into a controlled machine: a disabled axis would run away under it
+            raise CommandError("cannot apply a load torque: the drive is not enabled (only 0 is accepted)")
+        self.firmware.set_load_torque(torque)
 
     # ------------------------------------------------------------------ CiA 402
     def statusword(self) -> int:
@@ -679,6 +702,9 @@ class DriveNode:
             if self._stream_enabled:
                 logger.warning("node %d: host heartbeat lost, stream off", self.node_id)
                 self._stream_enabled = False
+            if self.firmware.load_torque_nm != 0.0:  # whatever the state: nobody watches the machine
+                logger.warning("node %d: host heartbeat lost, load torque cleared", self.node_id)
+                self.firmware.set_load_torque(0.0)
             status = self.firmware.status()
             in_session = self._session_snapshot is not None
             if not (status.state == "enabled" or status.exciting or in_session):

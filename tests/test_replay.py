@@ -34,7 +34,7 @@ def assert_same(replayed: dict, live: dict) -> None:
         )
     assert replayed["measurement"]["coherence"] == live["measurement"]["coherence"]
     assert replayed["measurement"]["freq_hz"] == live["measurement"]["freq_hz"]
-    assert replayed["fit"] == live["fit"]
+    assert replayed.get("fit") == live.get("fit")  # the paper's lead fit, where that strategy ran
     assert replayed["verified"] == live["verified"]
     assert replayed["outcome"] == live["outcome"]
 

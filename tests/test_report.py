@@ -108,7 +108,7 @@ def make_report(*, verified: bool = True, step: bool = True, before: bool = True
     verified_metrics["step"] = {"overshoot_pct": 12.7, "rise_time_s": 0.00431, "settling_time_s": 0.0187}
 
     report = {
-        "schema": "servo-tune.report/1",
+        "schema": "servo-tune.report/2",
         "node_id": 3,
         "plant": "montech-belt",
         "target": {"peaking_db": 1.0},
@@ -220,7 +220,7 @@ def test_report_json_round_trip(written):
     text = paths["json"].read_text()
     assert "NaN" not in text and "Infinity" not in text
     loaded = json.loads(text)
-    assert loaded["schema"] == "servo-tune.report/1"
+    assert loaded["schema"] == "servo-tune.report/2"
     assert loaded["node_id"] == 3
     np.testing.assert_array_equal(
         complex_from_json(loaded["measurement"]["L"]), complex_from_json(report["measurement"]["L"])
@@ -371,6 +371,30 @@ def test_console_table_marks_integral_off_and_missing_values():
 
 
 # ---------------------------------------------------------------------------------------------- missing data
+def test_a_report_without_the_papers_analysis_leaves_out_its_sections(tmp_path):
+    # Only the paper strategy fits a lead: without it there is no "fit" section, the gain-increase plot
+    # shows the measured H alone, and the strategy table has no row of the paper's design -- which
+    # appears where the paper's procedure ran.
+    robustness = {"worst_peaking_db": 1.8, "worst_variant": "c x0.8", "all_stable": True, "holds": True}
+    report = make_report()
+    del report["fit"]
+    report["curves"]["gain_increase"]["fit"] = None
+    report["strategy"] = {"strategy": "robust", "robustness": robustness}
+    paths = write_report(copy.deepcopy(report), tmp_path / "robust")
+    text = paths["html"].read_text(encoding="utf-8")
+    assert "gain_increase" in paths and "Gain-increase fit" not in text and "Lead fZ" not in text
+    assert "Paper&#39;s design" not in text and "robust" in text
+    report["strategy"]["paper"] = {
+        "filters": [{"type": "lag1", "fZ": 146.0, "fP": 74.0}],
+        "Kp": 0.1,
+        "Tn": 0.02,
+        "predicted": {"bandwidth_hz": 61.5},
+        "robustness": robustness,
+    }
+    text = write_report(copy.deepcopy(report), tmp_path / "paper")["html"].read_text(encoding="utf-8")
+    assert "Paper&#39;s design" in text and "61.5 Hz" in text
+
+
 def test_missing_optional_curves_give_a_report(tmp_path):
     report = make_report(verified=False, step=False, before=False)
     del report["curves"]["gain_increase"]

@@ -26,7 +26,6 @@ from tuner_host.report_json import (
     Lead,
     LoopMetricsJson,
     Measurement,
-    OptimiserRow,
     PaperDesign,
     PlantFrf,
     Report,
@@ -76,14 +75,15 @@ def test_complex_from_json_refuses_a_malformed_array():
 # ------------------------------------------------------------------------------ a report of a real design
 @pytest.fixture(scope="module")
 def designed(montech) -> tuple[Report, dict]:
-    """report.json of the optimal strategy's design on an offline PRBS measurement of montech-belt,
-    verified by a second measurement with the design, plus the arrays it was built from."""
+    """report.json of the paper strategy's design (the one whose report has every section) on an
+    offline PRBS measurement of montech-belt, verified by a second measurement with the design, plus
+    the arrays it was built from."""
     m = prbs_measurement(montech)
     measurement = m.estimate()
     s = m.signals
     capture = Capture(s.tick, s.e, s.v, s.excitation, int(s.tick[0]), m.period_ticks, 6, 0, m.spec)
     motor = MotorData.from_plant(montech)
-    plan = plan_tuning(measurement, KP_MEAS, motor, 1.0, BACKUP, "optimal")
+    plan = plan_tuning(measurement, KP_MEAS, motor, 1.0, BACKUP, "paper")
     report = build_report_skeleton(
         node_id=1,
         plant="montech-belt",
@@ -152,8 +152,7 @@ def test_a_designed_report_has_exactly_the_typed_sections(designed):
     assert set(loaded["curves"]["step"]) == _keys(StepCurve)
     assert set(loaded["curves"]) == _keys(report_json.Curves)
     assert set(loaded["strategy"]["paper"]) == _keys(PaperDesign)
-    rows = loaded["strategy"]["optimal"]["tried"]
-    assert rows and all(set(row) == _keys(OptimiserRow) for row in rows)
+    assert set(loaded["strategy"]) <= _keys(report_json.Strategy)
 
 
 def test_the_measure_report_has_the_tuning_measurement_section(designed, montech):
@@ -239,4 +238,3 @@ def test_report_json_is_a_leaf_and_nothing_it_imports_imports_back():
     reached = _reached("report_json")
     assert "report_json" not in reached  # no cycle through it
     assert reached <= {"fit", "frf", "metrics", "pi_design"}, reached
-    assert "procedure" not in _reached("optimal")  # the old optimal -> procedure -> optimal cycle

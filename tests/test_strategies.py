@@ -1,5 +1,6 @@
 """The tuning strategies on the analytic plant responses: inertia estimate and rigid-body rule, the
-plant variants against the truly varied plants, the joint optimiser against the paper's procedure.
+paper's procedure on the truly varied plants, and the interface: plan_tuning runs the chosen strategy
+only, and the registry, the CLI and the report agree on the names.
 
 The analytic G (``drive_emulator.contract.model.plant_response``) at the PRBS bins stands in for a perfect
 measurement; the sessions over CAN are in test_strategy_sessions.py.
@@ -8,22 +9,27 @@ measurement; the sessions over CAN are in test_strategy_sessions.py.
 from __future__ import annotations
 
 import dataclasses
+from types import SimpleNamespace
 
 import numpy as np
 import pytest
 from conftest import KP_MEAS, plant_named, prbs_measurement
+from rich.console import Console
 
 from drive_emulator.contract.excitation import ExcitationSpec, excited_bins
 from drive_emulator.contract.model import filter_chain_response, pi_response, plant_response
 from drive_emulator.contract.plant import Plant
 from drive_emulator.simulate import simulate
+from tuner_host import report_json
 from tuner_host.fit import MotorData
 from tuner_host.frf import LoopMeasurement
 from tuner_host.inertia import estimate_inertia, inertia_design
 from tuner_host.metrics import loop_metrics, peak_db
-from tuner_host.procedure import STRATEGIES, plan_tuning
-from tuner_host.robustness import PEAKING_SLACK_DB, plant_variants
+from tuner_host.procedure import plan_tuning
+from tuner_host.report import console_table
+from tuner_host.rule import PEAKING_SLACK_DB
 from tuner_host.stability import nyquist
+from tuner_host.strategies import DEFAULT_STRATEGY, STRATEGIES
 
 MP_DB = 1.0
 COMPLIANT = ("two-mass-1to1-stiff", "two-mass-1to9", "two-mass-1to48", "montech-belt", "three-mass-chain")
@@ -50,12 +56,13 @@ def _bits(stem: str) -> int:
 
 @pytest.fixture(scope="module")
 def plans() -> dict:
-    """plan_tuning of every strategy on every linear plant of the suite."""
+    """plan_tuning of the paper's and the inertia strategy on every linear plant of the suite (the
+    robust default has its own tests)."""
     out = {}
     for stem in ("rigid-motor", *COMPLIANT, "stiff-1khz-resonance"):
         plant = plant_named(stem)
         m = _measurement(plant, _bits(stem))
-        for strategy in STRATEGIES:
+        for strategy in ("paper", "inertia"):
             out[stem, strategy] = plan_tuning(
                 m, KP_MEAS, MotorData.from_plant(plant), MP_DB, BACKUP, strategy
             )
@@ -124,7 +131,7 @@ def test_inertia_guard_makes_the_rule_stable() -> None:
     assert design.Tn == pytest.approx(rigid.Tn * 10 ** (steps / 20), rel=1e-9)
 
 
-# -------------------------------------------------------------------------------------- robustness
+# ---------------------------------------------------------------------------------- the paper's design
 def _varied(plant: Plant, inertia: float, stiffness: float) -> Plant:
     """The plant with its (last) load's inertia and every coupling's stiffness scaled."""
     loads = list(plant.loads)
@@ -133,39 +140,8 @@ def _varied(plant: Plant, inertia: float, stiffness: float) -> Plant:
     return dataclasses.replace(plant, loads=tuple(loads))
 
 
-@pytest.mark.parametrize("stem", ["montech-belt", "two-mass-1to9", "stiff-1khz-resonance"])
-def test_variants_follow_the_truly_varied_plant(stem: str) -> None:
-    # The measured G reshaped for +-20 % must look like the plant that really changed: its
-    # resonance peak at the same bin (within 2 %) and the response within 2 dB away from the peak.
-    plant = plant_named(stem)
-    m = _measurement(plant)
-    G = m.L / KP_MEAS
-    plan = plan_tuning(m, KP_MEAS, MotorData.from_plant(plant), MP_DB, BACKUP)
-    variants = {v.name: v.G for v in plant_variants(m.freq_hz, G, MotorData.from_plant(plant), plan.lead)}
-    f = m.freq_hz
-    for name, (inertia, stiffness) in {"c -20 %": (1.0, 0.8), "c +20 %": (1.0, 1.2)}.items():
-        truth = plant_response(_varied(plant, inertia, stiffness), f)
-        peak = np.argmax(np.abs(truth) * f)
-        assert f[np.argmax(np.abs(variants[name]) * f)] == pytest.approx(f[peak], rel=0.02), name
-        away = np.abs(f - f[peak]) > 0.15 * f[peak]
-        error_db = np.abs(20 * np.log10(np.abs(variants[name][away] / truth[away])))
-        assert np.quantile(error_db, 0.95) < 2.0, (name, np.quantile(error_db, 0.95))
-
-
-def test_variant_count_and_names() -> None:
-    plant = plant_named("montech-belt")
-    m = _measurement(plant)
-    plan = plan_tuning(m, KP_MEAS, MotorData.from_plant(plant), MP_DB, BACKUP)
-    names = [v.name for v in plant_variants(m.freq_hz, m.L / KP_MEAS, MotorData.from_plant(plant), plan.lead)]
-    assert len(names) == 8 and len(set(names)) == 8
-    assert "J_L +20 %, c -20 %" in names
-    with pytest.raises(ValueError, match="spread"):
-        plant_variants(m.freq_hz, m.L, MotorData.from_plant(plant), plan.lead, spread=1.5)
-
-
-# ------------------------------------------------------------------------------------------ optimal
 def _worst_peaking_db_on_the_truly_varied_plants(plant: Plant, design, f: np.ndarray) -> float:
-    """Max |T| of `design` on `plant` with J_L and c at -20, 0, +20 % (the real plants), dB."""
+    """Max |T| of `design` on `plant` with J_L and c at -20, 0, +20 % combined (the real plants), dB."""
     controller = pi_response(design.Kp, design.Tn, f) * filter_chain_response(design.filters, f)
     return max(
         peak_db(controller * plant_response(_varied(plant, inertia, stiffness), f))
@@ -174,63 +150,95 @@ def _worst_peaking_db_on_the_truly_varied_plants(plant: Plant, design, f: np.nda
     )
 
 
-@pytest.mark.parametrize("stem", ["rigid-motor", *COMPLIANT, "stiff-1khz-resonance"])
-def test_optimal_keeps_the_target_and_claims_robustness(plans, stem: str) -> None:
-    optimal = plans[stem, "optimal"]
-    assert optimal.result.predicted.peaking_db <= MP_DB + 1e-3
-    assert optimal.details["robustness"]["holds"]
-
-
-def test_optimal_is_never_narrower_than_the_paper_when_that_is_robust(plans) -> None:
-    # The rigid motor is the suite's plant where the paper's design is robust (no resonance to move):
-    # there the optimiser keeps at least the paper's bandwidth.
-    paper, optimal = plans["rigid-motor", "paper"], plans["rigid-motor", "optimal"]
-    assert optimal.details["optimal"]["paper_robust"] is True
-    assert optimal.result.predicted.bandwidth_hz >= paper.result.predicted.bandwidth_hz - 1e-9
-
-
 @pytest.mark.parametrize("stem", [*COMPLIANT, "stiff-1khz-resonance"])
 def test_the_paper_design_is_judged_not_robust_where_the_varied_plant_breaks_it(plans, stem: str) -> None:
     # On every compliant plant of the suite the paper's design, put on the real plants with J_L and c
-    # at +-20 %, peaks more than the robustness slack (1 dB) above the target: the optimiser, which
-    # sees only the measurement reshaped for the variation, says so too.
+    # at +-20 %, peaks more than the robustness slack (1 dB) above the target: the assessment on the
+    # variants of the model fitted to the measurement says so too.
     design = plans[stem, "paper"].result
     worst_db = _worst_peaking_db_on_the_truly_varied_plants(plant_named(stem), design, _bins(_bits(stem)))
     assert worst_db > MP_DB + PEAKING_SLACK_DB
-    assert plans[stem, "optimal"].details["optimal"]["paper_robust"] is False
+    assert plans[stem, "paper"].details["robustness"]["holds"] is False
 
 
-@pytest.mark.parametrize(
-    "stem", ["montech-belt", "two-mass-1to9", "stiff-1khz-resonance", "two-mass-1to1-stiff"]
-)
-def test_optimal_keeps_the_peaking_on_the_truly_varied_plants(plans, stem: str) -> None:
-    # The independent check of the robustness claim: the optimal tuning on the real plants with
-    # J_L and c at +-20 % (not the reshaped data the optimiser saw) stays stable and within 1 dB
-    # (plus 0.3 dB for what the reshaping cannot know).
-    plant = plant_named(stem)
-    design = plans[stem, "optimal"].result
-    f = _bins()
-    controller = pi_response(design.Kp, design.Tn, f) * filter_chain_response(design.filters, f)
-    for inertia in (0.8, 1.0, 1.2):
-        for stiffness in (0.8, 1.0, 1.2):
-            L = controller * plant_response(_varied(plant, inertia, stiffness), f)
-            assert nyquist(f, L, 2).stable, (inertia, stiffness)
-    assert _worst_peaking_db_on_the_truly_varied_plants(plant, design, f) <= MP_DB + 1.0 + 0.3
+# ------------------------------------------------------------------------------------- the interface
+def _report(plan, m: LoopMeasurement, motor: MotorData) -> dict:
+    """report.json's skeleton of `plan` (the capture facts are placeholders)."""
+    from tuner_host.procedure import coherence_summary
+    from tuner_host.report_json import build_report_skeleton
 
-
-def test_optimal_widens_the_1khz_resonance_plant(plans) -> None:
-    # The paper's lag filter cannot treat a mode above its fit band; a low pass or notch can.
-    optimal, paper = (
-        plans["stiff-1khz-resonance", "optimal"].result,
-        plans["stiff-1khz-resonance", "paper"].result,
+    capture = SimpleNamespace(spec=ExcitationSpec(kind="prbs"), tick=np.zeros(1), lost=0, expected=1)
+    return build_report_skeleton(
+        node_id=1,
+        plant=None,
+        identity={},
+        peaking_db=MP_DB,
+        motor=motor,
+        backup=BACKUP,
+        measurement=m,
+        capture=capture,
+        kp=KP_MEAS,
+        velocity_offset=0.0,
+        plan=plan,
+        coherence=coherence_summary(m),
     )
-    assert optimal.predicted.bandwidth_hz > 2 * paper.predicted.bandwidth_hz
-    assert any(s.type in ("notch", "lowpass2") for s in optimal.filters)
+
+
+@pytest.mark.parametrize("name", list(STRATEGIES))
+def test_plan_tuning_runs_the_chosen_strategy_only(monkeypatch, name: str) -> None:
+    # Every other strategy's design raises; the chosen one is called exactly once, and the plan and
+    # its report say which ran (the paper's analysis -- report.json's fit and strategy.paper -- exists
+    # only where the paper's procedure ran).
+    calls = []
+    for other, strategy in STRATEGIES.items():
+        if other == name:
+            design = strategy.design
+            monkeypatch.setattr(strategy, "design", lambda *a, design=design: calls.append(1) or design(*a))
+        else:
+
+            def refuse(*args, other=other):
+                raise AssertionError(f"plan_tuning called the {other} strategy")
+
+            monkeypatch.setattr(strategy, "design", refuse)
+    plant = plant_named("two-mass-1to9")
+    m, motor = _measurement(plant), MotorData.from_plant(plant)
+    plan = plan_tuning(m, KP_MEAS, motor, MP_DB, BACKUP, name)
+    assert calls == [1]
+    assert plan.strategy == plan.details["strategy"] == name
+    assert (plan.analysis is not None) is (name == "paper")
+    report = _report(plan, m, motor)
+    assert report["strategy"]["strategy"] == name
+    assert set(report["strategy"]) <= set(report_json.Strategy.__annotations__), report["strategy"].keys()
+    assert ("fit" in report) is ("paper" in report["strategy"]) is (name == "paper")
+    assert (report["curves"]["gain_increase"]["fit"] is not None) is (name == "paper")
+    console = Console(record=True, width=140)
+    console.print(console_table({**report, "outcome": "dry_run"}))
+    assert f"strategy {name}" in console.export_text()
+
+
+def test_the_registry_the_cli_and_the_session_agree(capsys) -> None:
+    from tuner_host.cli import build_parser, strategy_help
+    from tuner_host.session import TuneOptions
+
+    assert DEFAULT_STRATEGY == "robust" and {"robust", "paper", "inertia"} == set(STRATEGIES)
+    assert all(strategy.name == name for name, strategy in STRATEGIES.items())
+    parser = build_parser()
+    assert parser.parse_args(["tune"]).strategy == DEFAULT_STRATEGY == TuneOptions().strategy
+    for name in STRATEGIES:
+        assert parser.parse_args(["tune", "--strategy", name]).strategy == name
+        assert parser.parse_args(["replay", "x.log", "--strategy", name]).strategy == name
+    with pytest.raises(SystemExit):
+        parser.parse_args(["tune", "--strategy", "magic"])
+    offered = ", ".join(f"'{name}'" for name in STRATEGIES)
+    assert f"(choose from {offered})" in capsys.readouterr().err
+    text = strategy_help("the tuning strategy")
+    assert f"(default {DEFAULT_STRATEGY})" in text
+    assert all(f"{name} = " in text for name in STRATEGIES), text
 
 
 def test_unknown_strategy_is_refused() -> None:
     plant = plant_named("rigid-motor")
-    with pytest.raises(ValueError, match="strategy must be one of paper, optimal, inertia"):
+    with pytest.raises(ValueError, match=f"strategy must be one of {', '.join(STRATEGIES)}"):
         plan_tuning(_measurement(plant), KP_MEAS, MotorData.from_plant(plant), MP_DB, BACKUP, "magic")
 
 
@@ -289,3 +297,33 @@ def test_verification_amplitude_keeps_the_current_loop_out_of_its_voltage_clamp(
     assert measured == pytest.approx(analytic, abs=0.3)
     measured_big, _ = _measured_peak_db(plant, kp, tn, notch, 3 * bound)
     assert measured_big > analytic + 1.0
+
+
+@pytest.mark.parametrize("how", ["fails", "misses"])
+def test_without_a_mechanics_model_paper_still_designs_and_nothing_claims_robustness(
+    monkeypatch, how
+) -> None:
+    # A chain that cannot be fitted (too few reliable bins, a fit outside the plant ranges) or that
+    # misses G by more than MAX_FIT_RESIDUAL gives no variants: the paper's design is still made, its
+    # robustness is reported as not assessed (never "holds"), report.json's mechanics is null; the
+    # robust strategy, which needs the variants, refuses.
+    import tuner_host.procedure as procedure
+
+    real_fit = procedure.fit_mechanics
+
+    def broken(*args):
+        if how == "fails":
+            raise ValueError("only 3 reliable bins")
+        return dataclasses.replace(real_fit(*args), residual=2 * procedure.MAX_FIT_RESIDUAL)
+
+    monkeypatch.setattr(procedure, "fit_mechanics", broken)
+    plant = plant_named("montech-belt")
+    m, motor = _measurement(plant), MotorData.from_plant(plant)
+    plan = plan_tuning(m, KP_MEAS, motor, MP_DB, BACKUP, "paper")
+    assert plan.mechanics is None and plan.variants == ()
+    assert plan.details["robustness"]["holds"] is False
+    assert plan.notes[0].startswith("mechanics:") and "no plant variants" in plan.notes[0]
+    assert any("not assessed" in note for note in plan.notes)
+    assert _report(plan, m, motor)["mechanics"] is None
+    with pytest.raises(ValueError, match="variants"):
+        plan_tuning(m, KP_MEAS, motor, MP_DB, BACKUP, "robust")

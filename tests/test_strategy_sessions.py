@@ -12,45 +12,63 @@ from sessions import bench, tune
 from test_replay import assert_same
 from test_tuner_session import assert_restored
 
+from drive_emulator.contract.plant import two_mass_parameters
 from tuner_host.inertia import STEP_DB
 from tuner_host.logfile import read_log
 from tuner_host.replay import Frames, replay_frames
 from tuner_host.session import TuneOptions, TuningError, TuningSession
+from tuner_host.strategies import DEFAULT_STRATEGY
 from tuner_host.verification import INERTIA_ATTEMPTS
 
 TARGET_DB = 1.0
 
 
 @pytest.fixture(scope="module")
-def optimal_montech(tmp_path_factory):
-    tmp = tmp_path_factory.mktemp("optimal")
-    report, firmware = tune(PLANTS / "montech-belt.toml", tmp, strategy="optimal")
+def paper_montech(tmp_path_factory):
+    tmp = tmp_path_factory.mktemp("paper")
+    report, firmware = tune(PLANTS / "montech-belt.toml", tmp, strategy="paper")
     return report, firmware, tmp
 
 
-def test_optimal_session_keeps_the_limit_and_is_robust(optimal_montech) -> None:
-    report, firmware, _ = optimal_montech
+def test_paper_session_keeps_the_limit_and_reports_its_analysis(paper_montech) -> None:
+    report, firmware, _ = paper_montech
     assert report["outcome"] == "tuned"
     assert report["verified"]["peaking_db"] <= TARGET_DB + 0.5
     strategy = report["strategy"]
-    assert strategy["strategy"] == "optimal"
-    assert strategy["robustness"]["holds"]
+    assert strategy["strategy"] == "paper"
+    # the paper's design is what the session wrote, and its analysis is in the report
+    assert (
+        report["result"]["Kp"] == strategy["paper"]["Kp"]
+        and report["result"]["Tn"] == strategy["paper"]["Tn"]
+    )
+    assert report["fit"]["order"] in ("lag1", "lag2") and report["fit"]["lead"] is not None
+    assert any(m.startswith(f"filter choice: {report['fit']['order']}") for m in report["messages"])
     # the paper's design is not robust on the belt drive (test_strategies checks that on the real varied
-    # plants); the optimiser's robust design is the wider one
-    assert strategy["optimal"]["paper_robust"] is False
-    assert report["predicted"]["bandwidth_hz"] > strategy["paper"]["predicted"]["bandwidth_hz"]
+    # plants), and the session's assessment says so
+    assert strategy["robustness"]["holds"] is False
     # what the drive holds is what the report says
     assert float(firmware.get("velocity_loop.Kp")) == pytest.approx(report["result"]["Kp"], rel=1e-6)
     types = [f["type"] for f in report["result"]["filters"]]
     assert [firmware.get(f"filter{slot}.type") for slot in range(1, len(types) + 1)] == types
 
 
-def test_replay_of_an_optimal_session_gives_the_same_result(optimal_montech) -> None:
-    report, _, tmp = optimal_montech
+def test_paper_lead_fit_finds_the_resonances(paper_montech) -> None:
+    """fZ and fP of the paper's lead fit within 5 % of the plant's f_AR and f_R (paper eqs. 1-2)."""
+    report, firmware, _ = paper_montech
+    load = firmware.plant.loads[0]
+    tm = two_mass_parameters(firmware.plant.motor.J, load.J, load.c, load.d)
+    lead = report["fit"]["lead"]
+    assert lead["fZ"] == pytest.approx(tm.f_AR_hz, rel=0.05)
+    assert lead["fP"] == pytest.approx(tm.f_R_hz, rel=0.05)
+
+
+def test_replay_of_a_paper_session_gives_the_same_result(paper_montech) -> None:
+    report, _, tmp = paper_montech
     log = read_log(tmp / "report" / "session.log")
-    replayed = replay_frames(Frames.from_log(log), 1, TARGET_DB, strategy="optimal")
+    replayed = replay_frames(Frames.from_log(log), 1, TARGET_DB, strategy="paper")
     assert len(replayed) == 1
     assert_same(replayed[0], report)
+    assert replayed[0]["strategy"] == report["strategy"]
 
 
 def test_inertia_session_never_commits_a_failed_loop(tmp_path) -> None:
@@ -93,14 +111,11 @@ def test_friction_plant_tunes_at_a_velocity_offset_and_reports_the_coherence(tmp
     at_offset = report["coherence"]
     assert at_offset["velocity_offset"] == 20.0
     assert any(m.startswith("coherence over") for m in report["messages"])
-    # The session measured once without the offset too. The PRBS is periodic, so the coherence stays
-    # high at standstill as well; the friction and backlash show in the response, and the report says so.
-    check = report["nonlinearity"]
-    assert check["difference_db_max"] > 1.0
-    assert check["coherence_median_standstill"] > 0.9
-    assert "does not show the friction and backlash" in check["text"]
-    assert check["text"] in report["messages"]
-    print(check["text"])
+    # The offset given is used as it is: no regime check (the ranging ran at the offset too), and the
+    # report says where the loop was measured (tests/test_nonlinear_session.py: the check by default).
+    regime = report["regime"]
+    assert regime["check"] is None and regime["regime"] == "moving" and regime["velocity_offset"] == 20.0
+    assert regime["text"] in report["messages"]
     del firmware
 
 
@@ -109,6 +124,6 @@ def test_strategy_option_is_validated() -> None:
 
     with pytest.raises(SystemExit):
         build_parser().parse_args(["tune", "--strategy", "magic"])
-    args = build_parser().parse_args(["tune", "--strategy", "optimal"])
-    assert args.strategy == "optimal"
-    assert build_parser().parse_args(["tune"]).strategy == "paper"
+    args = build_parser().parse_args(["tune", "--strategy", "paper"])
+    assert args.strategy == "paper"
+    assert build_parser().parse_args(["tune"]).strategy == DEFAULT_STRATEGY

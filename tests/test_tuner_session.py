@@ -20,7 +20,7 @@ from sessions import bench, tune
 
 from drive_emulator.contract import bus
 from drive_emulator.contract.model import plant_response
-from drive_emulator.contract.plant import load_plant, two_mass_parameters
+from drive_emulator.contract.plant import load_plant
 from drive_emulator.firmware import Firmware
 from tuner_host.capture import StreamCapture
 from tuner_host.pi_design import design_pi
@@ -52,16 +52,6 @@ def test_measured_G_matches_the_analytic_model(montech_session):
     assert np.abs(np.degrees(np.angle(ratio))).max() < 5.0
 
 
-def test_montech_lead_fit_finds_the_resonances(montech_session):
-    """fZ and fP of the lead fit within 5 % of the plant's f_AR and f_R (paper eqs. 1-2)."""
-    report, firmware = montech_session.report, montech_session.firmware
-    load = firmware.plant.loads[0]
-    tm = two_mass_parameters(firmware.plant.motor.J, load.J, load.c, load.d)
-    lead = report["fit"]["lead"]
-    assert lead["fZ"] == pytest.approx(tm.f_AR_hz, rel=0.05)
-    assert lead["fP"] == pytest.approx(tm.f_R_hz, rel=0.05)
-
-
 def test_montech_session_outputs(montech_session):
     report, firmware, folder = montech_session.report, montech_session.firmware, montech_session.folder
     for name in (
@@ -88,7 +78,6 @@ def test_montech_session_outputs(montech_session):
         "before",
         "measurement",
         "plant_frf",
-        "fit",
         "result",
         "predicted",
         "verified",
@@ -119,7 +108,8 @@ def test_montech_session_outputs(montech_session):
 @pytest.mark.parametrize("plant_name", ["rigid-motor", "two-mass-1to9", "montech-belt"])
 def test_verified_loop_keeps_the_target(plant_name, tmp_path, montech_session):
     """Verified peaking within 0.5 dB of the target, verified bandwidth within 10 % of the predicted;
-    no filter on the rigid motor; on the compliant plants the filter beats the best PI-only tuning."""
+    the default's design is never narrower than the best PI-only tuning on the same data (the peaking
+    oval's), and on the compliant plants its filters widen the loop by more than 10 %."""
     if plant_name == "montech-belt":
         report = montech_session.report
     else:
@@ -130,18 +120,15 @@ def test_verified_loop_keeps_the_target(plant_name, tmp_path, montech_session):
     assert abs(verified["peaking_db"] - target) <= 0.5
     assert verified["bandwidth_hz"] == pytest.approx(predicted["bandwidth_hz"], rel=0.10)
     assert verified["gain_margin_db"] > 0 and verified["phase_margin_deg"] > 0
-    filters = report["result"]["filters"]
-    if plant_name == "rigid-motor":
-        assert filters == []
-        return
-    assert filters and filters[0]["type"] in ("lag1", "lag2")
     f = np.array(report["plant_frf"]["freq_hz"])
     G = complex_from_json(report["plant_frf"]["G"])
     coherence = np.array(report["measurement"]["coherence"])
     pi_only = design_pi(f, G, (), target, coherence)
     ratio = predicted["bandwidth_hz"] / pi_only.predicted.bandwidth_hz
-    print(f"{plant_name}: bandwidth with filter / best PI-only = {ratio:.2f}")
-    assert ratio > 1.1
+    print(f"{plant_name}: bandwidth of the design / best PI-only = {ratio:.2f}")
+    assert ratio > (1.0 if plant_name == "rigid-motor" else 1.1)
+    if plant_name != "rigid-motor":
+        assert report["result"]["filters"]
 
 
 def test_measured_G_with_velocity_noise(tmp_path):

@@ -127,7 +127,7 @@ def test_the_replay_runs_the_live_sessions_verification_loop(tmp_path, monkeypat
 
     monkeypatch.setattr(verification, "MAX_PEAKING_EXCESS_DB", -TARGET_DB - 1.0)
     with pytest.raises(TuningError, match=f"after {VERIFY_ATTEMPTS} attempts"):
-        tune(PLANTS / "rigid-motor.toml", tmp_path)
+        tune(PLANTS / "rigid-motor.toml", tmp_path, strategy="paper")  # its first design is in the report
     live = json.loads((tmp_path / "report" / "report.json").read_text())
     attempts = [m for m in live["messages"] if m.startswith("verification ")]
     assert len(attempts) == VERIFY_ATTEMPTS and "backing off" in attempts[0]
@@ -135,11 +135,11 @@ def test_the_replay_runs_the_live_sessions_verification_loop(tmp_path, monkeypat
     assert live["result"]["Kp"] == pytest.approx(live["strategy"]["paper"]["Kp"] * STEP**2, rel=1e-12)
     frames = Frames.from_log(read_log(tmp_path / "report" / "session.log"))
 
-    (replayed,) = replay_frames(frames, 1, TARGET_DB)
+    (replayed,) = replay_frames(frames, 1, TARGET_DB, strategy="paper")
     assert replayed["outcome"] == live["outcome"] == "rolled_back"
     assert [m for m in replayed["messages"] if m.startswith("verification ")] == attempts
     assert replayed["result"] == live["result"] and replayed["verified"] == live["verified"]
 
     monkeypatch.undo()
     with pytest.raises(ReplayError, match="the replay accepts verification 1 .* the session measured again"):
-        replay_frames(frames, 1, TARGET_DB)
+        replay_frames(frames, 1, TARGET_DB, strategy="paper")

@@ -9,6 +9,7 @@ from __future__ import annotations
 
 import argparse
 import contextlib
+import inspect
 import json
 import math
 import sys
@@ -24,8 +25,8 @@ from rich.console import Console
 from rich.progress import BarColumn, Progress, TextColumn, TimeElapsedColumn
 
 from .client import DriveClient, DriveError, check_node_id
-from .procedure import STRATEGIES
-from .session import TuneOptions, TuningError, TuningSession, fault_text
+from .session import DEFAULT_TRAVEL_LIMIT_RAD, TuneOptions, TuningError, TuningSession, fault_text
+from .strategies import DEFAULT_STRATEGY, STRATEGIES
 
 DEFAULT_PLANT = "montech-belt"  # the packaged plant `servo-tune demo` runs when given none
 PHASES = ("connect", "measure", "fit", "PI design", "write", "verify")
@@ -69,9 +70,10 @@ def _options(args: argparse.Namespace, plant_name: str | None = None) -> TuneOpt
         dry_run=getattr(args, "dry_run", False),
         save=getattr(args, "save", False),
         velocity_offset=args.velocity_offset,
+        travel_limit_rad=getattr(args, "travel_limit", DEFAULT_TRAVEL_LIMIT_RAD),
         plant_name=plant_name,
         measure_only=getattr(args, "measure_only", False),
-        strategy=getattr(args, "strategy", "paper"),
+        strategy=getattr(args, "strategy", DEFAULT_STRATEGY),
         clear_faults=getattr(args, "clear_faults", False),
         watchdog_ms=round(args.watchdog_ms),
     )
@@ -497,8 +499,16 @@ def _tune_arguments(parser: argparse.ArgumentParser) -> None:
     parser.add_argument(
         "--velocity-offset",
         type=bounded(-2000.0, 2000.0, "rad/s"),
-        default=0.0,
-        help="velocity while measuring, rad/s (-2000..2000)",
+        default=None,
+        help="velocity while measuring, designing and verifying, rad/s (-2000..2000; default: the session "
+        "checks for friction and backlash and measures in motion where they change the response)",
+    )
+    parser.add_argument(
+        "--travel-limit",
+        type=bounded(0.0, 1e6, "rad"),
+        default=DEFAULT_TRAVEL_LIMIT_RAD,
+        help="motor travel, rad, that measuring in motion may take (default "
+        f"{DEFAULT_TRAVEL_LIMIT_RAD:g}); the session stops with an error where it needs more",
     )
     _host_argument(parser)
     parser.add_argument(
@@ -512,16 +522,21 @@ def _tune_arguments(parser: argparse.ArgumentParser) -> None:
         "--report", help="report folder (report.json, report.html, plots, samples, session.log)"
     )
     parser.add_argument("--json", action="store_true", help="print report.json to stdout")
-    _strategy_argument(parser, "the tuning strategy (default paper)")
+    _strategy_argument(parser, "the tuning strategy")
+
+
+def strategy_help(text: str) -> str:
+    """`text`, the default and each registered strategy with the first line of its class docstring."""
+    described = "; ".join(
+        f"{name} = {inspect.getdoc(type(strategy)).splitlines()[0].rstrip('.')}"
+        for name, strategy in STRATEGIES.items()
+    )
+    return f"{text} (default {DEFAULT_STRATEGY}): {described}".replace("%", "%%")  # argparse formats help
 
 
 def _strategy_argument(parser: argparse.ArgumentParser, text: str) -> None:
     parser.add_argument(
-        "--strategy",
-        choices=STRATEGIES,
-        default="paper",
-        help=f"{text}: paper = Krah 2004's procedure; optimal = filters and PI jointly, robust to "
-        "+-20 %% load inertia and stiffness; inertia = total inertia and a rigid-body rule, no filters",
+        "--strategy", choices=tuple(STRATEGIES), default=DEFAULT_STRATEGY, help=strategy_help(text)
     )
 
 

@@ -301,7 +301,7 @@ class DriveClient:
     def disarm_watchdog(self) -> None:
         self._write_refusable(bus.CONSUMER_HEARTBEAT_TIME, 0, "disarming the watchdog (0x1016)")
 
-    def _write_refusable(self, address: ObjectAddress, value: int, what: str) -> None:
+    def _write_refusable(self, address: ObjectAddress, value: int | float, what: str) -> None:
         """Write an object; a refusal raises DriveError with the drive's reason (0x2130 sub 4).
 
         The watchdog and session objects are refused while another host's session is open: the reason
@@ -470,6 +470,21 @@ class DriveClient:
     def velocity_actual(self) -> float:
         """The drive's velocity actual value (0x606C), rad/s."""
         return velocity_from_bus(int(self._read(bus.VELOCITY_ACTUAL_VALUE)))
+
+    def set_load_torque(self, torque_nm: float) -> None:
+        """Apply the drive's diagnostic load torque at the load (0x2140 sub 1), Nm; 0 removes it.
+
+        Bounded by the motor's peak torque (``load_torque_limit``); the drive clears it itself when it
+        disables, faults or its host watchdog trips. A refusal raises DriveError with the reason."""
+        self._write_refusable(bus.LOAD_TORQUE, float(torque_nm), f"the load torque {torque_nm:g} Nm (0x2140)")
+
+    def load_torque(self) -> float:
+        """The diagnostic load torque in force (0x2140 sub 1), Nm."""
+        return float(self._read(bus.LOAD_TORQUE))
+
+    def load_torque_limit(self) -> float:
+        """The bound of the load torque, the motor's peak torque kt * i_max (0x2140 sub 2), Nm."""
+        return float(self._read(bus.LOAD_TORQUE_LIMIT))
 
     def start_excitation(self) -> int:
         """Start the configured excitation; returns the tick of its first sample."""

@@ -38,6 +38,10 @@ class LoopMeasurement:
         Whole periods averaged.
     samples_filled : int
         Samples lost on the bus and filled with the mean of their phase over the other periods.
+    L_variance : numpy.ndarray or None
+        Variance E|L - L_true|^2 of the averaged L per bin, from the period-to-period scatter (the
+        delta method on the ratio of sums, pooled over neighbouring bins, see :func:`estimate_loop`);
+        None where not measured.
     """
 
     freq_hz: np.ndarray
@@ -46,6 +50,7 @@ class LoopMeasurement:
     coherence: np.ndarray
     periods_used: int
     samples_filled: int
+    L_variance: np.ndarray | None = None
 
 
 def regenerate_excitation(spec: ExcitationSpec, tick: np.ndarray, start_tick: int) -> np.ndarray:
@@ -126,6 +131,15 @@ def _period_spectra(
     return spectra, periods, filled
 
 
+_POOLED_BINS = 9  # the scatter of a bin and its 4 neighbours either side
+
+
+def _neighbour_mean(x: np.ndarray, width: int) -> np.ndarray:
+    """Mean of `x` over a window of `width` bins centred on each (fewer at the ends)."""
+    kernel = np.ones(width)
+    return np.convolve(x, kernel, "same") / np.convolve(np.ones(x.size), kernel, "same")
+
+
 def estimate_loop(
     tick: np.ndarray,
     e: np.ndarray,
@@ -150,6 +164,11 @@ def estimate_loop(
     Noise on the velocity estimate is uncorrelated with x, so it averages out of both sums; a naive
     sum conj(E) V / sum |E|^2 picks up -|S N|^2 in the numerator (the noise enters e with the opposite
     sign) and is biased towards -1 where |L| is small.
+
+    The variance of L comes from how the periods scatter about it: with a_p = conj(X_p) V_p and
+    b_p = conj(X_p) E_p, L = mean(a) / mean(b), and to first order (the delta method)
+    ``var L = sum_p |a_p - L b_p|^2 / (P (P - 1) |mean b|^2)``; for noise n on the velocity estimate
+    a_p - L b_p = conj(X_p) N_p, so this is the noise's scatter seen through the excitation.
 
     Parameters
     ----------
@@ -197,13 +216,24 @@ def estimate_loop(
     with np.errstate(divide="ignore", invalid="ignore"):
         coherence = np.where(s_xx * s_vv > 0, np.abs(s_xv) ** 2 / (s_xx * s_vv), 0.0)
     freq = np.asarray(bins, dtype=float) / (int(period_ticks) * TS_V)
+    L = s_xv / s_xe
+    scatter = np.sum(np.abs(np.conj(X) * V - L * (np.conj(X) * E)) ** 2, axis=0)
+    with np.errstate(divide="ignore", invalid="ignore"):
+        L_variance = scatter * used / ((used - 1) * np.abs(s_xe) ** 2)
+        # From a few periods one bin's variance is itself uncertain (2 (P - 1) degrees of freedom), and
+        # a bin that looks quiet by chance would dominate a weighted fit. The noise on the velocity
+        # estimate seen through the excitation, var L / |1 + L|^2, is smooth in frequency even where
+        # L is not: it is pooled over the neighbouring bins.
+        loop = np.abs(1 + L) ** 2
+        L_variance = loop * _neighbour_mean(L_variance / loop, _POOLED_BINS)
     return LoopMeasurement(
         freq_hz=freq,
-        L=s_xv / s_xe,
+        L=L,
         T=s_xv / s_xx,
         coherence=np.clip(coherence, 0.0, 1.0),
         periods_used=used,
         samples_filled=filled,
+        L_variance=L_variance,
     )
 
 

@@ -1,9 +1,10 @@
 """The figures of a velocity loop read from its sampled responses (drive-model.md, "Loop definitions").
 
 Open loop L = V/E, closed loop T = L/(1+L), both sampled on an ascending frequency grid (Hz). Every
-"where does the curve fall through a level" reading goes through one function, :func:`first_fall`;
-the readings differ only in how they place the frequency between the two bins around it. The step
-figures are read from a sampled step response.
+"where does the curve fall through a level" reading goes through one function, :func:`first_falls`
+(row-wise, so that the batch evaluator reads many loops with the same rule); the readings differ only
+in how they place the frequency between the two bins around it. The step figures are read from a
+sampled step response.
 
 Units: frequencies in Hz, gains in dB, phases in degrees, times in s.
 """
@@ -25,7 +26,10 @@ __all__ = [
     "clear_bandwidth_bin",
     "closed_loop_db",
     "crossover_hz",
+    "fall_hz",
     "first_fall",
+    "first_falls",
+    "loop_gain_db",
     "loop_metrics",
     "peak_db",
     "peaking_oval",
@@ -36,20 +40,50 @@ CLEAR_LEVEL_DB = -2.5
 """The level of the clear bandwidth: |T| at -2.5 dB, clear of the grazing jumps of the -3 dB point."""
 
 
+def first_falls(y: np.ndarray, level: float) -> np.ndarray:
+    """Per row of `y` (..., n): index i of the first sample pair where it falls through `level`
+    (y[i] >= level > y[i+1]), -1 where it never does; a NaN sample falls through nothing."""
+    y = np.asarray(y, dtype=float)
+    if y.shape[-1] < 2:
+        return np.full(y.shape[:-1], -1)
+    falls = (y[..., :-1] >= level) & (y[..., 1:] < level)
+    return np.where(falls.any(axis=-1), falls.argmax(axis=-1), -1)
+
+
 def first_fall(y: np.ndarray, level: float) -> int | None:
     """Index i of the first sample pair (i, i+1) where `y` falls through `level` (y[i] >= level > y[i+1]).
 
     None if it never does on the samples; a NaN sample falls through nothing.
     """
+    i = int(first_falls(y, level))
+    return None if i < 0 else i
+
+
+def fall_hz(f_hz: np.ndarray, y: np.ndarray, level: float) -> np.ndarray:
+    """Per row of `y` (..., n) sampled at `f_hz` (n,): the frequency where it first falls through
+    `level` (:func:`first_falls`), placed between the two bins linear in y over log f; NaN where it
+    never falls. Shape ``y.shape[:-1]``."""
+    f_hz = np.asarray(f_hz, dtype=float)
     y = np.asarray(y, dtype=float)
-    falls = np.flatnonzero((y[:-1] >= level) & (y[1:] < level))
-    return int(falls[0]) if falls.size else None
+    if y.shape[-1] < 2:
+        return np.full(y.shape[:-1], np.nan)
+    i = first_falls(y, level)
+    falls = i >= 0
+    i = np.where(falls, i, 0)[..., None]
+    y0 = np.take_along_axis(y, i, axis=-1)[..., 0]
+    y1 = np.take_along_axis(y, i + 1, axis=-1)[..., 0]
+    log_f = np.log(f_hz)
+    i = i[..., 0]
+    with np.errstate(divide="ignore", invalid="ignore"):  # the rows that never fall are dropped
+        t = np.where(falls, (level - y0) / (y1 - y0), 0.0)
+    return np.where(falls, np.exp(log_f[i] + t * (log_f[i + 1] - log_f[i])), np.nan)
 
 
-def _log_f_at(f_hz: np.ndarray, y: np.ndarray, i: int, level: float) -> float:
-    """The frequency where `y` reaches `level` between bins i and i+1, linear in y over log f."""
-    t = (level - y[i]) / (y[i + 1] - y[i])
-    return float(np.exp(np.log(f_hz[i]) + t * (np.log(f_hz[i + 1]) - np.log(f_hz[i]))))
+def loop_gain_db(L: np.ndarray) -> np.ndarray:
+    """|L| in dB; NaN where |L| is 0 or not finite (such a bin is no crossing)."""
+    with np.errstate(divide="ignore", invalid="ignore"):
+        l_db = 20 * np.log10(np.abs(L))
+    return np.where(np.isfinite(l_db), l_db, np.nan)
 
 
 def closed_loop_db(L: np.ndarray) -> np.ndarray:
@@ -67,12 +101,7 @@ def peak_db(L: np.ndarray, mask: np.ndarray | None = None) -> float:
 
 def crossover_hz(f_hz: np.ndarray, L: np.ndarray) -> float:
     """The lowest frequency where |L| falls through 1 (0 dB), Hz; NaN if it never does on the grid."""
-    f_hz = np.asarray(f_hz, dtype=float)
-    with np.errstate(divide="ignore"):
-        l_db = 20 * np.log10(np.abs(L))
-    l_db[~np.isfinite(l_db)] = np.nan  # a bin with |L| = 0 is no crossing
-    i = first_fall(l_db, 0.0)
-    return float("nan") if i is None else _log_f_at(f_hz, l_db, i, 0.0)
+    return float(fall_hz(f_hz, loop_gain_db(L), 0.0))
 
 
 def clear_bandwidth_bin(f_hz: np.ndarray, L: np.ndarray) -> float:
@@ -133,24 +162,23 @@ def loop_metrics(f_hz: np.ndarray, open_loop: np.ndarray) -> LoopMetrics:
     """
     f_hz = np.asarray(f_hz, dtype=float)
     t_db = closed_loop_db(open_loop)
-    l_db = 20 * np.log10(np.abs(open_loop))
+    l_db = loop_gain_db(open_loop)
     phase = np.degrees(np.unwrap(np.angle(open_loop)))
     # A loop with integrators and lags starts between -360 and 0 deg; angle() may have put a lowest
     # bin just past -180 deg at +179 deg, which would shift every reading by a turn.
     phase -= 360.0 * np.ceil(phase[0] / 360.0)
-    i = first_fall(t_db, -3.0)
-    bandwidth = _log_f_at(f_hz, t_db, i, -3.0) if i is not None else float("nan")
+    bandwidth = float(fall_hz(f_hz, t_db, -3.0))
     i = first_fall(l_db, 0.0)
     if i is None:
         crossover, phase_margin = float("nan"), float("nan")
     else:
-        crossover = _log_f_at(f_hz, l_db, i, 0.0)
+        crossover = float(fall_hz(f_hz, l_db, 0.0))
         phase_margin = 180.0 + float(np.interp(np.log(crossover), np.log(f_hz[i : i + 2]), phase[i : i + 2]))
     i = first_fall(phase, -180.0)
     if i is None:
         gain_margin = float("inf")
     else:
-        f180 = _log_f_at(f_hz, phase, i, -180.0)
+        f180 = float(fall_hz(f_hz, phase, -180.0))
         gain_margin = -float(np.interp(np.log(f180), np.log(f_hz[i : i + 2]), l_db[i : i + 2]))
     return LoopMetrics(bandwidth, float(t_db.max()), gain_margin, phase_margin, crossover)
 

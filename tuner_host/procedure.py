@@ -19,28 +19,17 @@ from drive_emulator.contract.filters import FILTER_FIELDS, FilterSpec
 from drive_emulator.contract.timing import TS_V
 
 from .capture import decode_capture
-from .fit import (
-    FilterChoice,
-    LeadFit,
-    MotorData,
-    choose_lag_filter,
-    fit_lead,
-    gain_increase_effect,
-    motor_only_response,
-    propose_hf_filter,
-)
+from .fit import MotorData, gain_increase_effect, motor_only_response
 from .frf import LoopMeasurement, estimate_loop, regenerate_excitation
-from .inertia import estimate_inertia, inertia_design
+from .mechanics import MechanicsFit, fit_mechanics
 from .metrics import LoopMetrics, step_metrics
-from .optimal import optimise
-from .pi_design import PIDesign, design_pi, predict
-from .report_json import Coherence, StepRecord, Strategy, filter_json
+from .pi_design import PIDesign, predict
+from .report_json import Coherence, Regime, RegimeCheck, StepRecord, Strategy
 from .robustness import PlantVariant, assess, plant_variants
+from .rule import VARIANT_FACTORS
 from .stability import nyquist
-
-STRATEGIES = ("paper", "optimal", "inertia")
-"""``paper``: the paper's sequential procedure; ``optimal``: filters and PI jointly, robust to +-20 %
-load inertia and stiffness; ``inertia``: total inertia and a rigid-body rule, no filters."""
+from .strategies import DEFAULT_STRATEGY, STRATEGIES, TuningProblem
+from .strategies.paper import PaperAnalysis, PaperResult
 
 
 @dataclass(frozen=True)
@@ -145,28 +134,74 @@ def filters_from_params(params: dict) -> tuple[FilterSpec, ...]:
 
 @dataclass(frozen=True)
 class TuningPlan:
-    """What the measured open loop leads to (steps 3 and 4 of the paper's procedure, or another
-    strategy's design on the same data).
+    """What the measured open loop leads to: the chosen strategy's design on the measured G, its
+    assessment on the plant variants, and the original tuning's prediction on the same G.
 
-    ``lead``, ``choice`` and ``hf_filter`` are the paper's analysis (computed for every strategy, so
-    the report can compare); ``result`` is the chosen strategy's design, ``paper`` the paper's.
+    Attributes
+    ----------
+    freq_hz, G, coherence : numpy.ndarray
+        The measured plant at the bins, (rad/s)/A, and its coherence.
+    H : numpy.ndarray
+        The gain-increase effect G / G_motor (the compliant load's share of G).
+    result : PIDesign
+        The strategy's design.
+    before_L, before : numpy.ndarray, LoopMetrics
+        The original tuning's loop on the measured G.
+    strategy : str
+        The strategy's name (``strategies.STRATEGIES``).
+    variants : tuple of PlantVariant
+        The plants the design was assessed on.
+    mechanics : MechanicsFit
+        The mass model fitted to G (the variants are built from it).
+    lowest_resonance_hz : float or None
+        The mass model's lowest anti-resonance, Hz (None: a rigid load).
+    notes : tuple of str
+        The strategy's notes and the robustness line, for the messages.
+    details : Strategy
+        report.json's ``strategy`` section.
+    analysis : PaperAnalysis or None
+        The paper's lead fit and filter choice (``paper`` strategy only).
     """
 
     freq_hz: np.ndarray
     G: np.ndarray
     coherence: np.ndarray
     H: np.ndarray
-    lead: LeadFit | None
-    choice: FilterChoice
-    hf_filter: FilterSpec | None
     result: PIDesign
     before_L: np.ndarray
     before: LoopMetrics
-    strategy: str = "paper"
-    paper: PIDesign | None = None
-    variants: tuple[PlantVariant, ...] = ()
+    strategy: str
+    variants: tuple[PlantVariant, ...]
+    mechanics: MechanicsFit | None  # None: no chain fits the measured G (``MAX_FIT_RESIDUAL``)
+    lowest_resonance_hz: float | None
     notes: tuple[str, ...] = ()
     details: Strategy = field(default_factory=dict)
+    analysis: PaperAnalysis | None = None
+
+
+MAX_FIT_RESIDUAL = 0.2
+"""A mechanics fit whose RMS relative error |G_model / G - 1| is larger does not describe the plant:
+its variants are not used (the ``robust`` strategy then refuses; the others design without them)."""
+
+
+def _mechanics(
+    f_hz: np.ndarray,
+    G: np.ndarray,
+    motor: MotorData,
+    coherence: np.ndarray,
+    G_variance: np.ndarray | None,
+) -> tuple[MechanicsFit | None, str]:
+    """The fitted chain (None where the fit fails or does not describe G) and the console line."""
+    try:
+        mechanics = fit_mechanics(f_hz, G, motor, coherence, G_variance)
+    except ValueError as error:  # too few reliable bins, a fit outside the plant's field ranges
+        return None, f"mechanics: no chain fits the measured G ({error}); no plant variants"
+    if not mechanics.residual <= MAX_FIT_RESIDUAL:
+        return None, (
+            f"mechanics: the best chain ({mechanics.masses} masses) misses the measured G by "
+            f"{100 * mechanics.residual:.0f} % RMS (limit {100 * MAX_FIT_RESIDUAL:.0f} %); no plant variants"
+        )
+    return mechanics, mechanics.text()
 
 
 def plan_tuning(
@@ -175,27 +210,21 @@ def plan_tuning(
     motor: MotorData,
     peaking_db: float,
     backup: dict,
-    strategy: str = "paper",
+    strategy: str = DEFAULT_STRATEGY,
     progress: Callable[[float], None] | None = None,
 ) -> TuningPlan:
-    """G = L / Kp (integral and filters off while measuring); the gain-increase effect and its lead
-    fit; the lag filter by the paper's rule; a notch / low pass where a high-frequency resonance
-    still limits; the PI by the peaking oval; the original tuning's prediction on the same G. Then
-    the `strategy`'s design (``STRATEGIES``) and its robustness on the varied plants. `progress`
-    is called with the optimiser's share done (0..1)."""
+    """G = L / Kp (integral and filters off while measuring), its plant variants, the `strategy`'s
+    design (``strategies.STRATEGIES``; no other strategy is run) and its robustness on the variants, the
+    original tuning's prediction on the same G. `progress` is passed to the strategy (share done, 0..1)."""
     if strategy not in STRATEGIES:
         raise ValueError(f"strategy must be one of {', '.join(STRATEGIES)} (got {strategy!r})")
     f = measurement.freq_hz
     G = measurement.L / kp_measure
     coherence = measurement.coherence
     H = gain_increase_effect(G, motor_only_response(motor, f))
-    lead = fit_lead(f, H, coherence)
-    choice = choose_lag_filter(lead)
-    filters: list[FilterSpec] = [choice.filter] if choice.filter is not None else []
-    hf = propose_hf_filter(f, G, coherence, tuple(filters), design_pi, peaking_db)
-    if hf is not None:
-        filters.append(hf)
-    paper = design_pi(f, G, tuple(filters), peaking_db, coherence)
+    G_variance = None if measurement.L_variance is None else measurement.L_variance / kp_measure**2
+    mechanics, mechanics_note = _mechanics(f, G, motor, coherence, G_variance)
+    variants = plant_variants(f, G, mechanics) if mechanics is not None else ()
     before_L, before = predict(
         f,
         G,
@@ -203,70 +232,41 @@ def plan_tuning(
         float(backup["velocity_loop.Tn"]),
         filters_from_params(backup),
     )
-    variants = plant_variants(f, G, motor, lead, coherence)
-    notes: list[str] = []
-    details: Strategy = {"strategy": strategy}
-    if strategy == "paper":
-        result = paper
-    elif strategy == "inertia":
-        estimate = estimate_inertia(f, G, coherence, motor)
-        result, rigid, steps = inertia_design(f, G, motor, estimate, peaking_db)
-        notes.append(
-            f"inertia: J_total {estimate.J_total:.3g} kg m^2 ({estimate.ratio:.2f} x the motor's) from "
-            f"{estimate.bins} bins {estimate.band_hz[0]:.1f}-{estimate.band_hz[1]:.1f} Hz; rigid-body rule "
-            f"Kp {rigid.Kp:.4g}, Tn {rigid.Tn * 1e3:.2f} ms"
-            + (f"; stability guard lowered the stiffness by {steps} dB" if steps else "")
-        )
-        details["inertia"] = {
-            **estimate.as_dict(),
-            "rule": {"Kp": rigid.Kp, "Tn": rigid.Tn, "rigid_model": rigid.predicted.as_dict()},
-            "guard_steps_db": steps,
-        }
-    else:
-        optimal = optimise(f, G, coherence, lead, peaking_db, paper, variants, progress)
-        best = optimal.best
-        paper_robust = optimal.paper is not None and not optimal.paper.kp_reduced
-        if paper_robust and best.design.predicted.bandwidth_hz < paper.predicted.bandwidth_hz:
-            result = paper  # the -3 dB bandwidth is the figure compared: never below the paper's
-            notes.append("optimal: no robust chain wider than the paper's; the paper's design is kept")
-        else:
-            result = best.design
-            notes.append(
-                f"optimal: chain {best.chain} ({', '.join(s.type for s in result.filters) or 'no filters'}), "
-                f"predicted {result.predicted.bandwidth_hz:.1f} Hz against the paper's "
-                f"{paper.predicted.bandwidth_hz:.1f} Hz"
-                + ("; Kp lowered to stay robust" if best.kp_reduced else "")
-            )
-        details["optimal"] = {"tried": optimal.tried, "paper_robust": paper_robust}
+    problem = TuningProblem(f, G, coherence, motor, peaking_db, mechanics, variants)
+    outcome = STRATEGIES[strategy].design(problem, progress)
+    result = outcome.design
     robustness = assess(f, variants, result, coherence)
-    details["robustness"] = {**robustness.as_dict(), "holds": robustness.holds(peaking_db)}
-    details["paper"] = {
-        "filters": [filter_json(s) for s in paper.filters],
-        "Kp": paper.Kp,
-        "Tn": paper.Tn,
-        "predicted": paper.predicted.as_dict(),
-        "robustness": assess(f, variants, paper, coherence).as_dict(),
+    details: Strategy = {
+        "strategy": strategy,
+        **outcome.details,
+        "robustness": {**robustness.as_dict(), "holds": robustness.holds(peaking_db)},
     }
-    notes.append(
-        f"robustness (J_L and c +-20 %): worst peaking {robustness.worst_peaking_db:.2f} dB "
-        f"({robustness.worst_variant or '-'})" + ("" if robustness.all_stable else ", a variant is unstable")
-    )
+    factors = " and ".join(f"x{f:g}" for f in VARIANT_FACTORS)
+    if not variants:
+        robustness_note = "robustness: not assessed (no plant variants without a mechanics model)"
+    else:
+        robustness_note = (
+            f"robustness (J_L and c {factors}): worst peaking {robustness.worst_peaking_db:.2f} dB "
+            f"({robustness.worst_variant or '-'})"
+            + ("" if robustness.all_stable else ", a variant is unstable")
+        )
     return TuningPlan(
-        f,
-        G,
-        coherence,
-        H,
-        lead,
-        choice,
-        hf,
-        result,
-        before_L,
-        before,
-        strategy,
-        paper,
-        variants,
-        tuple(notes),
-        details,
+        freq_hz=f,
+        G=G,
+        coherence=coherence,
+        H=H,
+        result=result,
+        before_L=before_L,
+        before=before,
+        strategy=strategy,
+        variants=variants,
+        mechanics=mechanics,
+        lowest_resonance_hz=None
+        if mechanics is None
+        else min((p["anti_resonance_hz"].value for p in mechanics.pairs()), default=None),
+        notes=(mechanics_note, *outcome.notes, robustness_note),
+        details=details,
+        analysis=outcome.analysis if isinstance(outcome, PaperResult) else None,
     )
 
 
@@ -275,9 +275,9 @@ MAX_PRBS_BITS = 14  # 0.24 Hz resolution, 4 s periods
 
 def resolution_bits(plan: TuningPlan, bits: int) -> int:
     """PRBS bits whose frequency resolution is about a tenth of the lowest resonance found (or `bits`)."""
-    if plan.lead is None:
+    if plan.lowest_resonance_hz is None:
         return bits
-    wanted_hz = plan.lead.fZ / 10
+    wanted_hz = plan.lowest_resonance_hz / 10
     needed = bits
     while needed < MAX_PRBS_BITS and 1 / (((1 << needed) - 1) * TS_V) > wanted_hz:
         needed += 1
@@ -302,7 +302,7 @@ def coherence_summary(measurement: LoopMeasurement, velocity_offset: float = 0.0
 
     With the periodic PRBS the coherence measures how alike the periods are: noise and responses that
     do not repeat lower it. A nonlinear but repeatable response (friction, backlash under a periodic
-    excitation) keeps it high; ``nonlinearity_check`` compares the response at two offsets for that.
+    excitation) keeps it high; ``regime_check`` compares the response at two amplitudes for that.
     """
     f, coherence = measurement.freq_hz, measurement.coherence
     band = (f >= COHERENCE_BAND_HZ[0]) & (f <= COHERENCE_BAND_HZ[1])
@@ -333,55 +333,171 @@ def coherence_summary(measurement: LoopMeasurement, velocity_offset: float = 0.0
     return summary
 
 
-def nonlinearity_check(
-    at_offset: LoopMeasurement, at_standstill: LoopMeasurement, velocity_offset: float
-) -> dict:
-    """The same excitation at the velocity offset and at standstill: how friction and backlash show.
+REGIME_Z_LIMIT = 2 * 1.645
+REGIME_MIN_EFFECT_DB = 0.5  # 90th-percentile difference that counts as a dependence, dB ...
+REGIME_MIN_EFFECT_DEG = 3.0  # ... or deg: a change smaller than both would not change the tuning
+"""The regime check's limit on the 90th percentile of the normalised difference (magnitude or phase):
+twice the 1.645 that noise and quantisation alone give (the 90th percentile of |N(0, 1)|), a margin for
+variances estimated from two periods."""
+REGIME_MIN_BINS = 20  # fewer coherent bins in both measurements: no comparison
+_P90 = 90.0
 
-    A PRBS is periodic, and the response of a time-invariant system to it -- linear or not -- is
-    periodic too, so the coherence (period-to-period consistency) stays high even where friction
-    changes sign every few milliseconds. What changes is the response itself: the two loops are
-    compared in magnitude (dB) over 10..1000 Hz, the standstill one interpolated onto the other's grid.
+
+def quantisation_variance(measurement: LoopMeasurement, amplitude: float, quantum_rad_s: float) -> np.ndarray:
+    """|dL / L|^2 per bin that the encoder's velocity quantisation leaves in L, expected value.
+
+    The position is quantised in steps of ``quantum_rad_s * Ts_v``; its error (uniform, variance
+    step^2 / 12) differenced into the velocity estimate has E|N_v|^2 = N q^2 sin^2(pi f Ts_v) / 3 per
+    bin of an N-sample period. It enters e and v alike (e = r - v), so dL / L = N_v X / (V E); with
+    V = T X, E = T X / L and |X|^2 = A^2 N (a +-A PRBS) that is q sin(pi f Ts_v) |1 + L|^2 / (sqrt(3) A
+    |L|). At standstill the error repeats every period (it follows the periodic position), so the
+    period-to-period scatter does not show it.
     """
-    f = at_offset.freq_hz
+    L = measurement.L
+    sine = np.sin(np.pi * measurement.freq_hz * TS_V)
+    with np.errstate(divide="ignore", invalid="ignore"):
+        return (quantum_rad_s * sine) ** 2 * np.abs(1 + L) ** 4 / (3 * amplitude**2 * np.abs(L) ** 2)
+
+
+def regime_check(
+    first: LoopMeasurement,
+    first_amplitude: float,
+    second: LoopMeasurement,
+    second_amplitude: float,
+    quantum_rad_s: float,
+) -> RegimeCheck:
+    """Does the response depend on the excitation amplitude (friction, backlash)? Two measurements at
+    standstill on the same PRBS grid, at two amplitudes, compared bin by bin.
+
+    A linear loop gives the same L at every amplitude, up to what each measurement's own uncertainty
+    allows: the period-to-period scatter (``LoopMeasurement.L_variance``) and the quantisation error
+    that repeats with the period (``quantisation_variance``). Per coherent bin of 10..1000 Hz the
+    difference ln(L2 / L1) is split into magnitude (real part) and phase (imaginary part), each
+    divided by its standard deviation sqrt(s^2 / 2), s^2 the sum of both measurements' relative
+    variances; for a linear loop each is about |N(0, 1)|. The response depends on the regime when the
+    90th percentile over the bins of either exceeds ``REGIME_Z_LIMIT`` and the difference itself is
+    over ``REGIME_MIN_EFFECT_DB`` or ``REGIME_MIN_EFFECT_DEG``.
+    """
+    if first.freq_hz.shape != second.freq_hz.shape or np.any(first.freq_hz != second.freq_hz):
+        raise ValueError("the regime check compares two measurements on the same frequency grid")
+    f = first.freq_hz
     band = (f >= COHERENCE_BAND_HZ[0]) & (f <= COHERENCE_BAND_HZ[1])
-    db_offset = 20 * np.log10(np.abs(at_offset.L[band]))
-    db_still = np.interp(f[band], at_standstill.freq_hz, 20 * np.log10(np.abs(at_standstill.L)))
-    difference = np.abs(db_still - db_offset)
-    worst = int(np.argmax(difference))
-    summary = {
-        "velocity_offset": velocity_offset,
-        "coherence_median_offset": coherence_summary(at_offset)["median"],
-        "coherence_median_standstill": coherence_summary(at_standstill)["median"],
-        "difference_db_median": float(np.median(difference)),
-        "difference_db_max": float(difference[worst]),
-        "difference_max_hz": float(f[band][worst]),
+    band &= (first.coherence >= LOW_COHERENCE) & (second.coherence >= LOW_COHERENCE)
+    check: RegimeCheck = {
+        "compared": "amplitude",
+        "amplitudes": [first_amplitude, second_amplitude],
+        "bins": int(np.count_nonzero(band)),
+        "z_limit": REGIME_Z_LIMIT,
     }
-    summary["text"] = (
-        f"at standstill the loop differs from the one at {velocity_offset:g} rad/s by up to "
-        f"{summary['difference_db_max']:.1f} dB at {summary['difference_max_hz']:.0f} Hz (median "
-        f"{summary['difference_db_median']:.2f} dB over "
-        f"{COHERENCE_BAND_HZ[0]:g}-{COHERENCE_BAND_HZ[1]:g} Hz); "
-        f"the coherence is {summary['coherence_median_standstill']:.3f} at standstill and "
-        f"{summary['coherence_median_offset']:.3f} at the offset"
+    if check["bins"] < REGIME_MIN_BINS:
+        check["depends"] = None
+        check["text"] = (
+            f"regime check: only {check['bins']} coherent bins at both amplitudes "
+            f"({first_amplitude:g} and {second_amplitude:g} rad/s): not compared"
+        )
+        return check
+    ratio = second.L[band] / first.L[band]
+    variance = quantisation_variance(first, first_amplitude, quantum_rad_s)[band]
+    variance = variance + quantisation_variance(second, second_amplitude, quantum_rad_s)[band]
+    for m in (first, second):
+        if m.L_variance is not None:
+            variance = variance + m.L_variance[band] / np.abs(m.L[band]) ** 2
+    sigma = np.sqrt(variance / 2)  # of each of ln|ratio| and its angle
+    magnitude, phase = np.abs(np.log(np.abs(ratio))), np.abs(np.angle(ratio))
+    with np.errstate(divide="ignore", invalid="ignore"):
+        z_magnitude, z_phase = magnitude / sigma, phase / sigma
+    check.update(
+        {
+            "difference_db_p90": float(np.percentile(20 / np.log(10) * magnitude, _P90)),
+            "difference_deg_p90": float(np.percentile(np.degrees(phase), _P90)),
+            "uncertainty_db_p90": float(np.percentile(20 / np.log(10) * sigma, _P90)),
+            "uncertainty_deg_p90": float(np.percentile(np.degrees(sigma), _P90)),
+            "z_magnitude_p90": float(np.percentile(z_magnitude, _P90)),
+            "z_phase_p90": float(np.percentile(z_phase, _P90)),
+        }
+    )
+    significant = max(check["z_magnitude_p90"], check["z_phase_p90"]) > REGIME_Z_LIMIT
+    # and large enough to matter: measuring in motion costs travel, and a change below the design's
+    # own acceptance (the verification's 0.5 dB) would not change the tuning
+    large = (
+        check["difference_db_p90"] > REGIME_MIN_EFFECT_DB
+        or check["difference_deg_p90"] > REGIME_MIN_EFFECT_DEG
+    )
+    check["depends"] = bool(significant and large)
+    check["text"] = (
+        f"regime check: at {second_amplitude:g} against {first_amplitude:g} rad/s the loop differs by "
+        f"{check['difference_db_p90']:.2f} dB / {check['difference_deg_p90']:.1f} deg (90th percentile of "
+        f"{check['bins']} coherent bins), {max(check['z_magnitude_p90'], check['z_phase_p90']):.1f} times "
+        f"its uncertainty ({check['uncertainty_db_p90']:.2f} dB / {check['uncertainty_deg_p90']:.1f} deg; "
+        f"limit {REGIME_Z_LIMIT:.2f}): "
         + (
-            ": the periodic PRBS makes even a nonlinear response repeat each period, so the coherence "
-            "does not show the friction and backlash; the change of the response does"
-            if summary["difference_db_max"] > 1.0
-            else ": the response does not depend on the offset (no nonlinearity to speak of)"
+            "the response depends on the amplitude (friction or backlash)"
+            if check["depends"]
+            else "the response does not depend on the amplitude"
         )
     )
-    return summary
+    return check
+
+
+def regime_pair(standstill: list[tuple[float, LoopMeasurement]]) -> tuple[int, int] | None:
+    """Which two of the short standstill measurements (amplitude, measurement; in the order measured)
+    the regime check compares: the last one and the latest before it at another amplitude (None: all
+    at one amplitude)."""
+    if not standstill:
+        return None
+    last = len(standstill) - 1
+    for k in range(last - 1, -1, -1):
+        if standstill[k][0] != standstill[last][0]:
+            return k, last
+    return None
+
+
+def velocity_sign_kept(capture: Capture, velocity_offset: float) -> float:
+    """The smallest velocity in the offset's direction over the capture's analysed periods (the first
+    one is the transient), rad/s: > 0 when friction kept its sign throughout."""
+    steady = capture.tick >= capture.start_tick + capture.period_ticks
+    return float(np.min(np.sign(velocity_offset) * capture.v[steady]))
+
+
+def regime_section(check: RegimeCheck | None, velocity_offset: float, velocity_min: float | None) -> Regime:
+    """report.json's ``regime``: what was compared, the decision, the offset the loop was measured,
+    designed and verified at (``velocity_min``: the smallest velocity in its direction during the
+    open-loop measurement, ``velocity_sign_kept``)."""
+    regime: Regime = {
+        "check": check,
+        "depends_on_regime": None if check is None else check.get("depends"),
+        "regime": "moving" if velocity_offset else "standstill",
+        "velocity_offset": velocity_offset,
+        "velocity_min": velocity_min,
+    }
+    if velocity_offset:
+        text = (
+            f"regime: measured, designed and verified in motion at {velocity_offset:g} rad/s "
+            f"(lowest velocity while measuring {velocity_min:.1f} rad/s)"
+        )
+    else:
+        text = "regime: measured, designed and verified at standstill"
+    if check is None or check.get("depends") is None:
+        text += " (no amplitude comparison)"
+    elif check["depends"] != bool(velocity_offset):
+        text += " as the velocity offset given says (the check " + (
+            "found a dependence)" if check["depends"] else "found none)"
+        )
+    regime["text"] = text
+    return regime
 
 
 STEP_SETTLE_S = 0.5  # s: the window of a verification step read from the stream
 
 
-def step_from_frames(frames: np.ndarray, stream_start: int, size: float, settle_ticks: int) -> StepRecord:
-    """Step-response figures from the stream of a velocity step of `size` rad/s."""
+def step_from_frames(
+    frames: np.ndarray, stream_start: int, size: float, settle_ticks: int, base: float = 0.0
+) -> StepRecord:
+    """Step-response figures from the stream of a velocity step from `base` to `size` rad/s (the
+    metrics are those of the step's height, size - base)."""
     decoded = decode_capture(frames, stream_start)
     r = decoded.a + decoded.b  # e + v = r
-    at_step = np.abs(r - size) < 0.02 * abs(size)
+    at_step = np.abs(r - size) < 0.02 * abs(size - base)
     moved = np.flatnonzero(at_step)
     start = int(moved[0]) if moved.size else 0
     # up to the command's return to zero (a fast drive may run past the settle time meanwhile)
@@ -389,7 +505,7 @@ def step_from_frames(frames: np.ndarray, stream_start: int, size: float, settle_
     stop = start + (int(back[0]) if back.size else at_step.size - start)
     window = slice(start, min(stop, start + settle_ticks))
     t = (decoded.tick[window] - decoded.tick[start]) * TS_V
-    metrics = step_metrics(t, decoded.b[window], size)
+    metrics = step_metrics(t, decoded.b[window] - base, size - base)
     return {
         "metrics": metrics.as_dict(),
         "curve": {"t_s": t.tolist(), "v": decoded.b[window].tolist(), "r": r[window].tolist()},

@@ -61,9 +61,14 @@ from .procedure import (
     estimate,
     lost_too_much,
     plan_tuning,
+    regime_check,
+    regime_pair,
+    regime_section,
     step_from_frames,
+    velocity_sign_kept,
 )
 from .report_json import Report, build_report_skeleton, set_report_result
+from .strategies import DEFAULT_STRATEGY
 from .verification import LimitHit, VerificationLoop
 
 MANUFACTURER_INDICES = range(0x2000, 0x6000)  # CiA 301's manufacturer-specific profile area
@@ -962,7 +967,10 @@ def _captures(session: SessionLog, prbs: list[Measurement], max_lost_share: floa
 
 
 def replay_session(
-    session: SessionLog, peaking_db: float = 1.0, max_lost_share: float = 0.05, strategy: str = "paper"
+    session: SessionLog,
+    peaking_db: float = 1.0,
+    max_lost_share: float = 0.05,
+    strategy: str = DEFAULT_STRATEGY,
 ) -> Report:
     """Re-run a session's analysis from its log with the session's `strategy` and target (they do not
     travel over the bus); returns a report like the live one, or raises ``ReplayError`` saying why the
@@ -1020,9 +1028,28 @@ def _replay(session: SessionLog, prbs: list[Measurement], peaking_db, max_lost_s
     m_open, c_open = used[open_loop[-1]].measurement, used[open_loop[-1]].capture
     verifications = used[open_loop[-1] + 1 :]
     motor = MotorData.from_parameters(session.reads)
+    # the live session's regime check: its short measurements at standstill (the ranging's PRBS, the
+    # first measurement's), the last two at different amplitudes compared
+    ranging_bits = int(used[open_loop[0]].measurement.settings["excitation.prbs_bits"])
+    standstill = [
+        (used[k].capture.spec.amplitude, estimate(used[k].capture))
+        for k in open_loop[:-1]
+        if float(used[k].measurement.settings.get("excitation.velocity_offset", 0.0)) == 0.0
+        and int(used[k].measurement.settings["excitation.prbs_bits"]) == ranging_bits
+    ]
+    pair = regime_pair(standstill)
+    check = None
+    if pair is not None:
+        (a1, m1), (a2, m2) = standstill[pair[0]], standstill[pair[1]]
+        check = regime_check(m1, a1, m2, a2, 2 * np.pi / motor.encoder_counts / TS_V)
+        messages.append(check["text"])
     measurement = estimate(c_open)
     plan = plan_tuning(measurement, session.kp_measure, motor, peaking_db, session.backup, strategy)
     velocity_offset = float(m_open.settings.get("excitation.velocity_offset", 0.0))
+    regime = regime_section(
+        check, velocity_offset, velocity_sign_kept(c_open, velocity_offset) if velocity_offset else None
+    )
+    messages.append(regime["text"])
     report = build_report_skeleton(
         node_id=node,
         plant=None,
@@ -1037,6 +1064,7 @@ def _replay(session: SessionLog, prbs: list[Measurement], peaking_db, max_lost_s
         plan=plan,
         coherence=coherence_summary(measurement, velocity_offset),
     )
+    report["regime"] = regime
     set_report_result(report, plan.result)
     steps = [m for m in session.measurements if m.start_tick is None and m.target_velocity]
     # the live session's verification loop, fed the logged verifications
@@ -1070,8 +1098,10 @@ def _replay(session: SessionLog, prbs: list[Measurement], peaking_db, max_lost_s
             if later_steps:
                 s = later_steps[0]
                 step_frames, _ = order_window(s.frames, s.stream_start)
+                # a step in motion starts from the velocity commanded before its stream (the offset)
+                base = velocity_from_bus(int(s.settings.get(_standard_name(bus.TARGET_VELOCITY), 0)))
                 step = step_from_frames(
-                    step_frames, s.stream_start, s.target_velocity, round(STEP_SETTLE_S / TS_V)
+                    step_frames, s.stream_start, s.target_velocity, round(STEP_SETTLE_S / TS_V), base
                 )
             set_report_result(report, attempt.design, attempt.verdict, verified, step)
         if not attempt.accepted:
@@ -1133,7 +1163,7 @@ def _replay(session: SessionLog, prbs: list[Measurement], peaking_db, max_lost_s
 def replay_sessions(
     sessions: Iterable[SessionLog],
     peaking_db: float = 1.0,
-    strategy: str = "paper",
+    strategy: str = DEFAULT_STRATEGY,
     max_lost_share: float = 0.05,
 ) -> Iterator[tuple[SessionLog, Report | None, ReplayError | None]]:
     """Each session with its report, or the reason it cannot be replayed."""
@@ -1148,7 +1178,7 @@ def replay_chunks(
     chunks: Iterable[Frames],
     replay: LogReplay,
     peaking_db: float = 1.0,
-    strategy: str = "paper",
+    strategy: str = DEFAULT_STRATEGY,
     log_info: Callable[[], dict] | None = None,
 ) -> Iterator[tuple[SessionLog, Report | None, ReplayError | None]]:
     """Each session in `chunks` (a log's frames, in log order) as soon as it ends, with its report or
@@ -1171,7 +1201,7 @@ def replay_chunks(
 
 
 def replay_frames(
-    frames: Frames, node_id: int | None = None, peaking_db: float = 1.0, strategy: str = "paper"
+    frames: Frames, node_id: int | None = None, peaking_db: float = 1.0, strategy: str = DEFAULT_STRATEGY
 ) -> list[Report]:
     """The reports of every session of `node_id` (or of every node) in `frames` (a whole log in
     memory); raises ``ReplayError`` when a session cannot be replayed as it ran, or none holds a

@@ -29,6 +29,7 @@ from drive_emulator.contract.filters import FIELDS_USED  # noqa: E402
 
 from .metrics import crossover_hz, peaking_oval  # noqa: E402
 from .report_json import complex_from_json, write_report_json  # noqa: E402
+from .rule import VARIANT_FACTORS  # noqa: E402
 
 __all__ = [
     "METRICS",
@@ -68,6 +69,8 @@ STEP_METRICS: tuple[tuple[str, str, str, float, str], ...] = (
 MISSING = "—"
 
 COLORS = {"before": "tab:gray", "predicted": "tab:blue", "verified": "tab:red"}
+
+_FACTORS = " and ".join(f"x{f:g}" for f in VARIANT_FACTORS)  # the rule's variants, one at a time
 
 
 # --------------------------------------------------------------------------------------------------
@@ -455,7 +458,8 @@ def _plot_gain_increase(report: Mapping[str, Any], path: Path) -> Path | None:
     ax.legend(loc="best", fontsize=8)
     residual = _finite(_get(report, "fit", "residual_db"))
     extra = f", rms residual {residual:.2f} dB" if residual is not None else ""
-    ax.set_title(f"Gain-increase effect of the compliant load and lead fit{extra}")
+    fitted = " and lead fit" if fit is not None else ""
+    ax.set_title(f"Gain-increase effect of the compliant load{fitted}{extra}")
     return _save(fig, path)
 
 
@@ -523,7 +527,7 @@ _CAPTIONS = {
     "closed_loop_bode": "Closed-loop Bode plot |T| and phase with the -3 dB line and the peaking target.",
     "nichols": "Nichols chart of the open loop with the peaking oval |T| = target.",
     "coherence": "Coherence of the open-loop measurement.",
-    "gain_increase": "Gain-increase effect of the compliant load and the lead fit (paper fig. 12).",
+    "gain_increase": "Gain-increase effect of the compliant load (and the paper's lead fit, paper fig. 12).",
     "step_response": "Verified velocity step response.",
 }
 
@@ -593,8 +597,11 @@ def _result_filters_table(report: Mapping[str, Any]) -> dict[str, Any] | None:
     return _table(("Slot", "Type", "Parameters"), rows, num_from=9) if rows else None
 
 
-def _fit_table(report: Mapping[str, Any]) -> dict[str, Any]:
-    fit = report.get("fit") or {}
+def _fit_table(report: Mapping[str, Any]) -> dict[str, Any] | None:
+    """The paper's lead fit (None where the paper's analysis did not run)."""
+    fit = report.get("fit")
+    if not isinstance(fit, Mapping):
+        return None
     lead = fit.get("lead")
     rows = [["Order", _value_text(fit.get("order"))]]
     if isinstance(lead, Mapping):
@@ -627,6 +634,11 @@ def _measurement_table(report: Mapping[str, Any]) -> dict[str, Any]:
     coherence = report.get("coherence") or {}
     if coherence.get("text"):
         rows.append(["Linearity", str(coherence["text"])])
+    regime = report.get("regime") or {}
+    if (regime.get("check") or {}).get("text"):
+        rows.append(["Regime check", str(regime["check"]["text"])])
+    if regime.get("text"):
+        rows.append(["Regime", str(regime["text"])])
     return _table(("Item", "Value"), rows, num_from=9)
 
 
@@ -649,20 +661,22 @@ def _robustness_text(robustness: Mapping[str, Any] | None) -> str:
 
 
 def _strategy_table(strategy: Mapping[str, Any]) -> dict[str, Any]:
-    """The strategy's decisions, its robustness and the paper's design on the same data."""
+    """The strategy's decisions and its robustness (and the paper's design where that ran)."""
     robustness = strategy.get("robustness") or {}
-    paper = strategy.get("paper") or {}
     rows = [
         ["Strategy", _value_text(strategy.get("strategy"))],
-        ["Result on J_L and c +-20 %", _robustness_text(robustness)],
+        [f"Result on J_L and c {_FACTORS}", _robustness_text(robustness)],
         ["Robust (within 1 dB of the target, all stable)", _value_text(robustness.get("holds"))],
-        [
-            "Paper's design on the same data",
-            f"{_fmt(_get(paper, 'predicted', 'bandwidth_hz'), '{:.1f}', 'Hz')}, "
-            f"{_filters_text(paper.get('filters')) or 'no filters'}; "
-            f"{_robustness_text(paper.get('robustness'))}",
-        ],
     ]
+    paper = strategy.get("paper")
+    if isinstance(paper, Mapping):
+        rows.append(
+            [
+                "Paper's design",
+                f"{_fmt(_get(paper, 'predicted', 'bandwidth_hz'), '{:.1f}', 'Hz')}, "
+                f"{_filters_text(paper.get('filters'))}; {_robustness_text(paper.get('robustness'))}",
+            ]
+        )
     inertia = strategy.get("inertia")
     if isinstance(inertia, Mapping):
         band = inertia.get("band_hz") or [None, None]
@@ -679,25 +693,6 @@ def _strategy_table(strategy: Mapping[str, Any]) -> dict[str, Any]:
             ["Stability guard", f"{inertia.get('guard_steps_db')} dB below the rigid rule"],
         ]
     return _table(("Item", "Value"), rows, num_from=9)
-
-
-def _optimiser_table(strategy: Mapping[str, Any]) -> dict[str, Any] | None:
-    """The best design of each filter chain the optimiser tried."""
-    optimal = strategy.get("optimal")
-    if not (isinstance(optimal, Mapping) and optimal.get("tried")):
-        return None
-    rows = [
-        [
-            str(r.get("chain")),
-            _filters_text(r.get("filters")) or "-",
-            _fmt(r.get("bandwidth_hz"), "{:.1f}", "Hz"),
-            _fmt(r.get("clear_bandwidth_hz"), "{:.1f}", "Hz"),
-            _fmt(r.get("robust_worst_peaking_db"), "{:.2f}", "dB"),
-            "yes" if r.get("kp_lowered_for_robustness") else "",
-        ]
-        for r in optimal["tried"]
-    ]
-    return _table(("Chain", "Filters", "-3 dB", "-2.5 dB", "Worst varied", "Lowered"), rows, num_from=2)
 
 
 def _figures(plots: Mapping[str, Path]) -> list[dict[str, str]]:
@@ -739,7 +734,6 @@ def write_html(report: dict, plots: dict[str, Path], path: Path) -> None:
         measurement=_measurement_table(report),
         parameters=_parameters_table(report),
         strategy=None if strategy is None else _strategy_table(strategy),
-        optimiser=None if strategy is None else _optimiser_table(strategy),
         messages=[str(m) for m in report.get("messages") or []],
     )
     Path(path).write_text(html, encoding="utf-8")
@@ -772,7 +766,10 @@ def console_table(report: dict) -> Table:
         caption += " (nothing written to the drive)"
     strategy = report.get("strategy") or {}
     if strategy.get("robustness"):
-        caption += f"; J_L and c +-20 %: {_robustness_text(strategy['robustness'])}"
+        caption += f"; J_L and c {_FACTORS}: {_robustness_text(strategy['robustness'])}"
+    regime = report.get("regime") or {}
+    if regime.get("text"):
+        caption += f"\n{regime['text']}"
     title = f"Velocity loop, node {report.get('node_id', '?')}"
     if strategy.get("strategy"):
         title += f", strategy {strategy['strategy']}"

@@ -56,8 +56,13 @@ __all__ = [
     "write_text_atomic",
 ]
 
-SCHEMA = "servo-tune.report/1"
-"""The schema version every report.json carries in its ``schema`` key."""
+SCHEMA = "servo-tune.report/2"
+"""The schema version every report.json carries in its ``schema`` key.
+
+/2: ``fit`` (the paper's lead fit) and ``strategy.paper`` are present only where the ``paper``
+strategy ran; ``curves.gain_increase.fit`` is null otherwise; ``strategy.optimal`` is gone; new
+``mechanics`` (the chain fitted to G with 95 % intervals, ``mechanics.MechanicsFit.as_dict``) and
+``regime`` (where the loop was measured) sections."""
 
 
 # ---------------------------------------------------------------------------------------- sections
@@ -170,23 +175,8 @@ class Curves(TypedDict, total=False):
     step: StepCurve
 
 
-class OptimiserRow(TypedDict):
-    """The best design of one filter chain the optimiser tried (``strategy.optimal.tried``)."""
-
-    chain: str
-    filters: list[FilterJson]
-    Kp: float
-    Tn: float
-    bandwidth_hz: float
-    clear_bandwidth_hz: float
-    peaking_db: float
-    robust_worst_peaking_db: float
-    kp_lowered_for_robustness: bool
-    evaluations: int
-
-
 class PaperDesign(TypedDict):
-    """The paper's design on the same data (kept beside any other strategy's, to compare)."""
+    """The paper's design and its robustness (``paper`` strategy only)."""
 
     filters: list[FilterJson]
     Kp: float
@@ -196,13 +186,14 @@ class PaperDesign(TypedDict):
 
 
 class Strategy(TypedDict, total=False):
-    """The strategy's decisions (``procedure.TuningPlan.details``)."""
+    """The strategy's decisions (``procedure.TuningPlan.details``): its name, the strategy's own section
+    (``paper``, ``inertia``, ``robust``: whichever ran) and the design's robustness on the variants."""
 
     strategy: str
-    inertia: dict[str, Any]
-    optimal: dict[str, Any]
-    robustness: dict[str, Any]
     paper: PaperDesign
+    inertia: dict[str, Any]
+    robust: dict[str, Any]
+    robustness: dict[str, Any]
 
 
 class Coherence(TypedDict):
@@ -212,6 +203,34 @@ class Coherence(TypedDict):
     lowest: float
     lowest_hz: float
     velocity_offset: float
+    text: str
+
+
+class RegimeCheck(TypedDict, total=False):
+    """The amplitude comparison (``procedure.regime_check``): 90th percentiles over the coherent bins."""
+
+    compared: str
+    amplitudes: list[float]
+    bins: int
+    z_limit: float
+    difference_db_p90: float
+    difference_deg_p90: float
+    uncertainty_db_p90: float
+    uncertainty_deg_p90: float
+    z_magnitude_p90: float
+    z_phase_p90: float
+    depends: bool | None
+    text: str
+
+
+class Regime(TypedDict, total=False):
+    """Where the loop was measured, designed and verified (``procedure.regime_section``)."""
+
+    check: RegimeCheck | None
+    depends_on_regime: bool | None
+    regime: str
+    velocity_offset: float
+    velocity_min: float | None
     text: str
 
 
@@ -229,6 +248,7 @@ class Timing(TypedDict, total=False):
     wall_s: float
     drive_time_s: float
     drive_time_elapsed_s: float
+    travel_rad: float
 
 
 class Report(TypedDict, total=False):
@@ -243,12 +263,13 @@ class Report(TypedDict, total=False):
     before: Before
     measurement: Measurement
     plant_frf: PlantFrf
-    fit: Fit
+    fit: Fit  # paper strategy only
     curves: Curves
     motor: dict[str, Any]
     strategy: Strategy
+    mechanics: dict[str, Any] | None  # mechanics.MechanicsFit.as_dict; None: no chain fits G
     coherence: Coherence
-    nonlinearity: dict[str, Any]
+    regime: Regime
     result: Result
     predicted: LoopMetricsJson
     verified: Verified | None
@@ -274,6 +295,19 @@ class CaptureFacts(Protocol):
     def expected(self) -> int: ...
 
 
+class PaperAnalysisFacts(Protocol):
+    """What the report reads of the paper's analysis (``strategies.paper.PaperAnalysis``)."""
+
+    @property
+    def lead(self) -> LeadFit | None: ...
+    @property
+    def choice(self) -> FilterChoice: ...
+
+
+class MechanicsFacts(Protocol):
+    def as_dict(self) -> dict[str, Any]: ...
+
+
 class PlanFacts(Protocol):
     """What the report reads of a tuning plan (``procedure.TuningPlan``)."""
 
@@ -282,9 +316,9 @@ class PlanFacts(Protocol):
     @property
     def H(self) -> np.ndarray: ...
     @property
-    def lead(self) -> LeadFit | None: ...
+    def analysis(self) -> PaperAnalysisFacts | None: ...
     @property
-    def choice(self) -> FilterChoice: ...
+    def mechanics(self) -> MechanicsFacts | None: ...
     @property
     def before_L(self) -> np.ndarray: ...
     @property
@@ -408,10 +442,12 @@ def build_report_skeleton(
     plan: PlanFacts,
     coherence: Coherence,
 ) -> Report:
-    """report.json up to the result: target, before, measurement, plant FRF, fit, curves, strategy."""
+    """report.json up to the result: target, before, measurement, plant FRF, fit (the paper's analysis,
+    where it ran), curves, strategy."""
     f = measurement.freq_hz
-    lead = plan.lead
-    return {
+    analysis = plan.analysis
+    lead = None if analysis is None else analysis.lead
+    report: Report = {
         "schema": SCHEMA,
         "node_id": node_id,
         "plant": plant,
@@ -420,11 +456,14 @@ def build_report_skeleton(
         "before": {"params": backup, "metrics": plan.before.as_dict()},
         "measurement": _measurement(measurement, capture, kp, velocity_offset),
         "plant_frf": {"freq_hz": f.tolist(), "G": complex_to_json(plan.G)},
-        "fit": {
+    }
+    if analysis is not None:
+        report["fit"] = {
             "lead": _lead(lead),
-            "order": plan.choice.order,
+            "order": analysis.choice.order,
             "residual_db": None if lead is None else lead.residual_db,
-        },
+        }
+    report |= {
         "curves": {
             "freq_hz": f.tolist(),
             "before_L": complex_to_json(plan.before_L),
@@ -436,8 +475,10 @@ def build_report_skeleton(
         },
         "motor": motor.__dict__,
         "strategy": plan.details,
+        "mechanics": None if plan.mechanics is None else plan.mechanics.as_dict(),
         "coherence": coherence,
     }
+    return report
 
 
 def _set_verified(

@@ -8,11 +8,15 @@
    parameters), back up every tunable parameter;
 2. measure the open loop: filters off, integral off, a measuring Kp from the motor data, PRBS at the
    velocity command auto-ranged from small upward until the coherence is good while current and
-   velocity stay within limits; L = V/E by the excitation-instrument estimator; G = L / (C F);
-3. filter: the compliant load's gain-increase effect H = G / G_motor, a coherence-weighted lead fit,
-   none / lag1 / lag2 by the paper's rule, installed as the inverse (DZ = DP = 0.5); a notch or low
-   pass where a high-frequency resonance still limits the loop;
-4. PI by the peaking oval on the measured G (never an unstable or limit-violating prediction);
+   velocity stay within limits; L = V/E by the excitation-instrument estimator; G = L / (C F). The
+   regime: two standstill measurements at different amplitudes (the ranging's last two, or one more
+   short one) are compared (``procedure.regime_check``); where friction or backlash makes the response
+   depend on the amplitude, the open loop is measured, and the design verified and stepped, in motion
+   at a velocity offset (within ``travel_limit_rad``); a given ``velocity_offset`` is used as it is;
+3. model: the chain of masses fitted to G (``mechanics``) and the robustness rule's 4 plant variants;
+4. design: the chosen strategy (``strategies``; default ``robust``: the widest PI and filters that keep
+   the rule, by a global search; ``paper``: the paper's lag filter and peaking oval) -- never an
+   unstable or limit-violating prediction;
 5. write filters and gains in an order whose every intermediate state is predicted stable;
 6. verify: measure the new open and closed loop and a small velocity step; back off or roll back when
    the measured peaking exceeds the target by more than 0.5 dB or the loop looks unstable (the loop of
@@ -40,7 +44,12 @@ import can
 import canopen
 import numpy as np
 
-from drive_emulator.contract.bus import N_FILTER_SLOTS, VELOCITY_UNIT_RAD_S
+from drive_emulator.contract.bus import (
+    N_FILTER_SLOTS,
+    VELOCITY_UNIT_RAD_S,
+    velocity_from_bus,
+    velocity_to_bus,
+)
 from drive_emulator.contract.excitation import ExcitationSpec
 from drive_emulator.contract.filters import FILTER_FIELDS, FilterSpec
 from drive_emulator.contract.timing import TS_V
@@ -60,12 +69,16 @@ from .procedure import (
     estimate,
     looks_stable,
     lost_too_much,
-    nonlinearity_check,
     plan_tuning,
+    regime_check,
+    regime_pair,
+    regime_section,
     resolution_bits,
     step_from_frames,
+    velocity_sign_kept,
 )
 from .report_json import (
+    RegimeCheck,
     Report,
     build_measure_report,
     build_report_skeleton,
@@ -73,6 +86,7 @@ from .report_json import (
     write_text_atomic,
 )
 from .stability import integrators
+from .strategies import DEFAULT_STRATEGY
 from .verification import (
     LimitHit,
     VerificationLoop,
@@ -85,6 +99,8 @@ START_AMPLITUDE_QUANTA = 20  # first ranging amplitude, in quanta of the velocit
 STREAM_STALL_S = 10.0  # no stream frame for this long during a measurement: the link is dead
 MIN_AMPLITUDE_QUANTA = 400  # the measurement amplitude floor, in quanta of the velocity estimate
 STANDSTILL_RAD_S = 50 * VELOCITY_UNIT_RAD_S  # after the step the motor is at rest below this (1.2 rad/s)
+RANGING_BITS_LESS = 2  # the ranging's PRBS is this many bits shorter than the measurement's
+DEFAULT_TRAVEL_LIMIT_RAD = 500.0  # 80 motor revolutions: what measuring in motion may take by default
 
 
 class TuningError(RuntimeError):
@@ -103,8 +119,13 @@ class TuneOptions:
         Measure and compute, but write nothing (the session is aborted at the end).
     save : bool
         Store the result in the drive (0x1010) after a successful verification.
-    velocity_offset : float
-        Constant velocity while measuring, rad/s (friction plants away from standstill).
+    velocity_offset : float or None
+        Constant velocity while measuring, designing and verifying, rad/s: given, it is used as it
+        is; None (default): the session compares two standstill measurements at different amplitudes
+        (``procedure.regime_check``) and measures in motion when friction or backlash shows.
+    travel_limit_rad : float
+        The motor travel, rad, that measuring in motion may take (the velocity offset times the
+        duration of every measurement at it); a session that would need more stops with an error.
     current_share : float
         Largest share of the current limit the excitation may use.
     prbs_bits : int
@@ -118,7 +139,7 @@ class TuneOptions:
     measure_crossover_hz : float
         The measuring Kp makes the motor-only loop cross 0 dB here (low: stable with margin).
     strategy : str
-        ``paper`` (default), ``optimal`` or ``inertia`` (``procedure.STRATEGIES``).
+        A name in ``strategies.STRATEGIES`` (default ``strategies.DEFAULT_STRATEGY``).
     clear_faults : bool
         Clear the drive's latched faults (CiA 402 fault reset) before tuning; without it a faulted
         drive is refused.
@@ -127,7 +148,8 @@ class TuneOptions:
     peaking_db: float = 1.0
     dry_run: bool = False
     save: bool = False
-    velocity_offset: float = 0.0
+    velocity_offset: float | None = None
+    travel_limit_rad: float = DEFAULT_TRAVEL_LIMIT_RAD
     current_share: float = 0.3
     prbs_bits: int = 11
     periods: int = 4
@@ -137,7 +159,7 @@ class TuneOptions:
     step_size_rad_s: float = 5.0
     plant_name: str | None = None
     measure_only: bool = False
-    strategy: str = "paper"
+    strategy: str = DEFAULT_STRATEGY
     clear_faults: bool = False
 
 
@@ -152,7 +174,8 @@ class SessionState:
     backup: dict = field(default_factory=dict)
     messages: list[str] = field(default_factory=list)
     captures: dict[str, Capture] = field(default_factory=dict)
-    standstill: LoopMeasurement | None = None
+    regime_check: RegimeCheck | None = None
+    velocity_min: float | None = None  # in motion: the smallest velocity in the offset's direction
 
 
 def _filter_params(slot: int, spec: FilterSpec) -> dict[str, object]:
@@ -254,6 +277,9 @@ class TuningSession:
         self._committed = False
         self._saved = False
         self._motor: MotorData | None = None  # the drive's motor data, read once at connect
+        # the velocity offset the measurements run at (the option, or the regime check's choice)
+        self._offset = self.options.velocity_offset or 0.0
+        self._travel_rad = 0.0  # motor travel of the measurements in motion so far
 
     @property
     def report(self) -> dict | None:
@@ -362,21 +388,9 @@ class TuningSession:
 
         # 3. filter, 4. PI
         self.progress("fit", 0.0)
-        # the paper's analysis first: its lead fit says whether a finer grid is needed
-        plan = plan_tuning(measurement, kp_meas, motor, o.peaking_db, self.state.backup)
-        needed = resolution_bits(plan, bits)
-        if needed > bits:
-            # the lowest resonance needs a finer frequency grid (about a tenth of its frequency)
-            self.state.messages.append(
-                f"lowest resonance near {plan.lead.fZ:.1f} Hz: measuring again with {needed}-bit PRBS "
-                f"({1 / (TS_V * ((1 << needed) - 1)):.2f} Hz resolution)"
-            )
-            bits = needed
-            capture = self._capture("open_loop", amplitude, bits, periods=o.periods)
-            measurement = estimate(capture)
-            plan = None
-        if plan is None or o.strategy != "paper":
-            plan = plan_tuning(
+
+        def plan_now() -> TuningPlan:  # the chosen strategy only, on the measurement as it stands
+            return plan_tuning(
                 measurement,
                 kp_meas,
                 motor,
@@ -385,22 +399,28 @@ class TuningSession:
                 o.strategy,
                 lambda share: self.progress(o.strategy, share),
             )
-        self.state.messages.append(coherence_summary(measurement, o.velocity_offset)["text"])
-        paper_says = "filter choice" if o.strategy == "paper" else "the paper's filter choice"
-        self.state.messages.append(f"{paper_says}: {plan.choice.order} ({plan.choice.reason})")
-        if plan.hf_filter is not None:
+
+        plan = plan_now()
+        # the paper's flow: a finer grid for a low resonance; the other strategies fit a model of G
+        needed = resolution_bits(plan, bits) if o.strategy == "paper" else bits
+        if needed > bits:
+            # the lowest resonance needs a finer frequency grid (about a tenth of its frequency)
             self.state.messages.append(
-                f"the paper's procedure adds a {plan.hf_filter.type} for a high-frequency resonance"
+                f"lowest resonance near {plan.lowest_resonance_hz:.1f} Hz: measuring again with "
+                f"{needed}-bit PRBS ({1 / (TS_V * ((1 << needed) - 1)):.2f} Hz resolution)"
             )
+            bits = needed
+            capture = self._capture("open_loop", amplitude, bits, periods=o.periods)
+            measurement = estimate(capture)
+            plan = plan_now()
+        self.state.messages.append(coherence_summary(measurement, self._offset)["text"])
         self.state.messages.extend(plan.notes)
         self.progress("fit", 1.0)
         self.progress("PI design", 1.0)
         result = plan.result
         report = self._report_skeleton(identity, motor, measurement, kp_meas, amplitude, bits, plan)
-        if self.state.standstill is not None:
-            check = nonlinearity_check(measurement, self.state.standstill, o.velocity_offset)
-            report["nonlinearity"] = check
-            self.state.messages.append(check["text"])
+        report["regime"] = regime_section(self.state.regime_check, self._offset, self.state.velocity_min)
+        self.state.messages.append(report["regime"]["text"])
         self._report = report
         if o.dry_run:
             self._set_result(report, result)
@@ -488,7 +508,7 @@ class TuningSession:
             measurement=measurement,
             capture=capture,
             kp=kp,
-            velocity_offset=o.velocity_offset,
+            velocity_offset=self._offset,
             metrics=verdict.metrics,
             step=step,
         )
@@ -526,10 +546,11 @@ class TuningSession:
         self, amplitude: float, bits: int, periods: int, velocity_offset: float | None
     ) -> Capture:
         """One excitation and its stream capture."""
-        c, o = self.client, self.options
-        offset = o.velocity_offset if velocity_offset is None else velocity_offset
+        c = self.client
+        offset = self._offset if velocity_offset is None else velocity_offset
         spec = self._excitation_spec(amplitude, bits)
         n = (1 << bits) - 1
+        self._claim_travel(offset, (periods + 1) * n)
         c.set_many(
             {
                 "excitation.kind": "prbs",
@@ -573,7 +594,8 @@ class TuningSession:
         return capture
 
     def _measure_open_loop(self, kp: float, motor):
-        """Auto-range the amplitude from small upward, then the final measurement."""
+        """Auto-range the amplitude from small upward, find the regime (unless the velocity offset is
+        given), then the final measurement (in motion when the response depends on the regime)."""
         c, o = self.client, self.options
         v_limit = float(c.get("limits.velocity"))
         i_limit = float(c.get("limits.current"))
@@ -583,7 +605,8 @@ class TuningSession:
         floor = quantise_amplitude(MIN_AMPLITUDE_QUANTA * quantum)
         amplitude = quantise_amplitude(max(0.5, START_AMPLITUDE_QUANTA * quantum))
         bits = o.prbs_bits
-        ranging_bits = max(8, bits - 1)
+        ranging_bits = max(8, bits - RANGING_BITS_LESS)
+        standstill: list[tuple[float, LoopMeasurement]] = []  # the short measurements at standstill
         for trial in range(8):
             self.progress("measure", trial / 10)
             try:
@@ -595,10 +618,12 @@ class TuningSession:
                 )
                 break
             measurement = estimate(capture)
+            if not self._offset:
+                standstill.append((amplitude, measurement))
             band = (measurement.freq_hz >= 10) & (measurement.freq_hz <= 1000)
             coherence = float(np.median(measurement.coherence[band]))
             current_peak = kp * float(np.max(np.abs(capture.e)))  # P only, no filters: i_cmd = Kp e
-            velocity_peak = float(np.max(np.abs(capture.v - o.velocity_offset)))
+            velocity_peak = float(np.max(np.abs(capture.v - self._offset)))
             self.state.messages.append(
                 f"ranging: amplitude {amplitude:g} rad/s, median coherence {coherence:.3f}, "
                 f"current peak {current_peak:.2f} A, velocity peak {velocity_peak:.1f} rad/s"
@@ -607,28 +632,100 @@ class TuningSession:
             grow = 4.0 if coherence >= 0.98 else 2.0
             headroom = min(
                 o.current_share * i_limit / max(current_peak, 1e-9),
-                0.5 * v_limit / max(velocity_peak + abs(o.velocity_offset), 1e-9),
+                0.5 * v_limit / max(velocity_peak + abs(self._offset), 1e-9),
             )
             if good or headroom < 1.25:
                 break
             amplitude = quantise_amplitude(amplitude * min(grow, headroom / 1.2))
-        if o.velocity_offset:
-            self._measure_at_standstill(amplitude, bits)
+        self._find_regime(standstill, amplitude, ranging_bits, quantum, bits, v_limit)
         self.progress("measure", 0.8)
         capture = self._capture("open_loop", amplitude, bits, periods=o.periods)
+        if self._offset:
+            self.state.velocity_min = velocity_sign_kept(capture, self._offset)
+            if self.state.velocity_min <= 0 and o.velocity_offset is None:
+                # friction changed sign during the measurement: once more at twice the offset
+                self.state.messages.append(
+                    f"at {self._offset:g} rad/s the velocity fell to {self.state.velocity_min:.1f} rad/s "
+                    "(friction changed sign): measuring again at twice the offset"
+                )
+                self._set_offset(2 * self._offset, amplitude, bits, v_limit)
+                capture = self._capture("open_loop", amplitude, bits, periods=o.periods)
+                self.state.velocity_min = velocity_sign_kept(capture, self._offset)
+                if self.state.velocity_min <= 0:
+                    raise TuningError(
+                        f"in motion at {self._offset:g} rad/s the velocity still fell to "
+                        f"{self.state.velocity_min:.1f} rad/s: friction changes sign while measuring; "
+                        "give a larger --velocity-offset"
+                    )
         measurement = estimate(capture)
         self.progress("measure", 1.0)
         return measurement, amplitude, bits
 
-    def _measure_at_standstill(self, amplitude: float, bits: int) -> None:
-        """The same excitation once without the velocity offset (compared after the final
-        measurement: how a nonlinearity around standstill changes the response, for the report)."""
-        try:
-            capture = self._capture("standstill", amplitude, bits, periods=2, velocity_offset=0.0)
-        except _ExcitationEnded as ended:
-            self.state.messages.append(f"at standstill the excitation hit the {ended.reason} limit")
+    def _find_regime(
+        self,
+        standstill: list[tuple[float, LoopMeasurement]],
+        amplitude: float,
+        ranging_bits: int,
+        quantum: float,
+        bits: int,
+        v_limit: float,
+    ) -> None:
+        """Compare two standstill measurements at different amplitudes (the ranging's last two, or one
+        more short one at half the amplitude); where the response depends on the amplitude, measure
+        from here on in motion at a velocity offset of the excitation's amplitude. A given velocity
+        offset is used as it is (the comparison is reported if the ranging holds one)."""
+        o = self.options
+        pair = regime_pair(standstill)
+        if pair is None and o.velocity_offset is None and standstill:
+            half = quantise_amplitude(amplitude / 2)
+            try:
+                capture = self._capture("regime_check", half, ranging_bits, periods=2)
+            except _ExcitationEnded as ended:
+                self.state.messages.append(f"regime check: the excitation ended ({ended.reason})")
+            else:
+                standstill.append((half, estimate(capture)))
+                pair = regime_pair(standstill)
+        if pair is None:
             return
-        self.state.standstill = estimate(capture)
+        (a1, m1), (a2, m2) = standstill[pair[0]], standstill[pair[1]]
+        check = self.state.regime_check = regime_check(m1, a1, m2, a2, quantum)
+        self.state.messages.append(check["text"])
+        if o.velocity_offset is None and check["depends"]:
+            self._set_offset(amplitude, amplitude, bits, v_limit)
+
+    def _set_offset(self, offset: float, amplitude: float, bits: int, v_limit: float) -> None:
+        """Measure, design and verify at `offset` rad/s from here on: refused beyond the velocity limit,
+        or when the open-loop measurement, a verification and the step at it need more travel than
+        ``travel_limit_rad`` allows."""
+        o = self.options
+        offset = float(np.float32(offset))
+        if abs(offset) + amplitude > v_limit:
+            raise TuningError(
+                f"measuring in motion needs {abs(offset) + amplitude:g} rad/s (offset {offset:g} and "
+                f"excitation {amplitude:g} rad/s), above limits.velocity {v_limit:g} rad/s"
+            )
+        ticks = 2 * (o.periods + 1) * ((1 << bits) - 1) + 2 * round(STEP_SETTLE_S / TS_V)
+        needed = self._travel_rad + abs(offset) * ticks * TS_V
+        if needed > o.travel_limit_rad:
+            raise TuningError(
+                f"friction or backlash changes the response, and measuring in motion at {offset:g} rad/s "
+                f"needs {needed:.0f} rad of motor travel (measurement, verification and step); "
+                f"the travel limit is {o.travel_limit_rad:g} rad: raise --travel-limit, or give "
+                "--velocity-offset 0 to tune at standstill"
+            )
+        self._offset = offset
+
+    def _claim_travel(self, offset: float, ticks: int) -> None:
+        """Count a measurement's travel at `offset` over `ticks` (before it runs; beyond the travel
+        limit it does not run)."""
+        travel = abs(offset) * ticks * TS_V
+        if self._travel_rad + travel > self.options.travel_limit_rad:
+            raise TuningError(
+                f"the next measurement at {offset:g} rad/s would take the motor travel to "
+                f"{self._travel_rad + travel:.0f} rad, beyond the travel limit of "
+                f"{self.options.travel_limit_rad:g} rad"
+            )
+        self._travel_rad += travel
 
     # ------------------------------------------------------------------ writing and verification
     def _write_result(self, plan: TuningPlan, result: PIDesign) -> None:
@@ -670,19 +767,26 @@ class TuningSession:
         return measurement, step
 
     def _step(self) -> dict:
+        """A velocity step of ``step_size_rad_s``, from the session's velocity offset (reached and
+        settled first, in the stream's window) to the offset plus the step."""
         c, o = self.client, self.options
-        size = o.step_size_rad_s
+        settle_ticks = round(STEP_SETTLE_S / TS_V)
         c.set("excitation.kind", "off")
+        bus_offset = velocity_from_bus(velocity_to_bus(self._offset))  # what the drive will be told
+        self._claim_travel(bus_offset, 2 * settle_ticks)  # before anything moves
+        base = c.set_velocity(self._offset) if self._offset else 0.0  # the bus's velocity, as replayed
         self.capture.start()
         c.configure_stream(True)
         stream_start = c.stream_start_tick()
         self.capture.anchor(stream_start)
-        size = c.set_velocity(size)  # the velocity the bus can carry, as a replay reads it
-        settle_ticks = round(STEP_SETTLE_S / TS_V)
-        self.capture.wait_for_tick(stream_start + settle_ticks, STREAM_STALL_S)
+        if base:
+            self.capture.wait_for_tick(stream_start + settle_ticks, STREAM_STALL_S)
+        stepped = self.capture.latest_tick if base else stream_start
+        target = c.set_velocity(base + math.copysign(o.step_size_rad_s, base or 1.0))  # away from 0
+        self.capture.wait_for_tick(stepped + settle_ticks, STREAM_STALL_S)
         c.set_velocity(0.0)
         c.configure_stream(False)
-        step = step_from_frames(self.capture.stop(), stream_start, size, settle_ticks)
+        step = step_from_frames(self.capture.stop(), stream_start, target, settle_ticks, base)
         self._drive_ticks_used += step["ticks"]
         wait_until(lambda: abs(c.velocity_actual()) < STANDSTILL_RAD_S, 2.0)
         return step
@@ -725,7 +829,9 @@ class TuningSession:
                     c.disarm_watchdog()
             c.stop_heartbeat()
             return "nothing was changed"
-        for action in (c.stop_excitation, lambda: c.configure_stream(False), c.disable):
+        # the target velocity back to 0 too: the drive keeps 0x60FF, and the next enable would run at it
+        stop_moving = (c.stop_excitation, lambda: c.configure_stream(False), lambda: c.set_velocity(0.0))
+        for action in (*stop_moving, c.disable):
             with contextlib.suppress(Exception):  # keep going: the next steps matter more
                 action()
         if self._session_open:
@@ -794,9 +900,9 @@ class TuningSession:
             measurement=measurement,
             capture=captured,
             kp=kp,
-            velocity_offset=self.options.velocity_offset,
+            velocity_offset=self._offset,
             plan=plan,
-            coherence=coherence_summary(measurement, self.options.velocity_offset),
+            coherence=coherence_summary(measurement, self._offset),
         )
 
     def _set_result(
@@ -814,6 +920,7 @@ class TuningSession:
             "wall_s": time.monotonic() - self._wall_start,
             "drive_time_s": self._drive_ticks_used * TS_V,
             "drive_time_elapsed_s": (self.client.status().tick - self._tick_start) * TS_V,
+            "travel_rad": self._travel_rad,  # the motor travel of the measurements in motion
         }
         if self.report_dir is not None:
             from .report import write_report

@@ -23,7 +23,7 @@ from dataclasses import dataclass
 
 import numpy as np
 
-__all__ = ["NyquistResult", "integrators", "nyquist"]
+__all__ = ["NyquistCount", "NyquistResult", "count_unstable_poles", "integrators", "nyquist"]
 
 _TOP_GAIN = 0.5  # |L| at the highest bin below this: 1 + L cannot wind round 0 on the way to Nyquist
 
@@ -56,6 +56,72 @@ class NyquistResult:
         return self.certified and self.unstable_poles == 0
 
 
+@dataclass(frozen=True)
+class NyquistCount:
+    """Outcome of :func:`count_unstable_poles`, one entry per loop (arrays of the loops' shape).
+
+    Attributes
+    ----------
+    unstable_poles : numpy.ndarray
+        Z per loop, int; -1 where the data cannot certify it.
+    fault : numpy.ndarray
+        Why not certified, int: 0 certified, :data:`NONFINITE`, :data:`TOP_GAIN` or :data:`LOW_PHASE`.
+    low_phase_rad : numpy.ndarray
+        arg L at the lowest bin on the branch nearest the integrators' asymptote, rad.
+    """
+
+    unstable_poles: np.ndarray
+    fault: np.ndarray
+    low_phase_rad: np.ndarray
+
+    @property
+    def stable(self) -> np.ndarray:
+        return (self.fault == 0) & (self.unstable_poles == 0)
+
+
+NONFINITE, TOP_GAIN, LOW_PHASE = 1, 2, 3  # NyquistCount.fault codes
+
+
+def count_unstable_poles(L: np.ndarray, integrators: np.ndarray | int) -> NyquistCount:
+    """The Nyquist count of :func:`nyquist` for many loops at once.
+
+    Parameters
+    ----------
+    L : numpy.ndarray
+        Open loops (..., n) on one ascending grid (as for :func:`nyquist`), complex.
+    integrators : numpy.ndarray or int
+        Poles at z = 1 per loop (1 or 2), broadcast to ``L.shape[:-1]``.
+    """
+    L = np.asarray(L, dtype=complex)
+    k = np.broadcast_to(np.asarray(integrators), L.shape[:-1])
+    asymptote = -k * math.pi / 2
+    with np.errstate(invalid="ignore"):  # non-finite loops are flagged, their arithmetic dropped
+        # w = 0+ to the lowest bin: from the asymptote to arg L(f_min) at infinite |L| (the branch of
+        # arg L nearest the asymptote), then along the ray to 1 + L(f_min).
+        phi = np.angle(L[..., 0])
+        phi = phi + 2 * math.pi * np.round((asymptote - phi) / (2 * math.pi))
+        arg = np.arctan2(L.imag, 1.0 + L.real)  # arg(1 + L)
+        start = phi + _wrap(arg[..., 0] - phi)
+        # across the bins: the unwrapped change of arg(1 + L) (np.unwrap's rule: a step of more than
+        # half a turn is a wrap of the principal value)
+        step = np.diff(arg, axis=-1)
+        wraps = np.count_nonzero(step > math.pi, axis=-1) - np.count_nonzero(step < -math.pi, axis=-1)
+        across = arg[..., -1] - arg[..., 0] - 2 * math.pi * wraps
+        change = start + across - asymptote
+        winding = (2 * change - k * math.pi) / (2 * math.pi)  # counter-clockwise turns of the contour
+    fault = np.select(
+        [
+            ~np.isfinite(L).all(axis=-1),
+            ~(np.abs(L[..., -1]) < _TOP_GAIN),
+            ~(np.abs(phi - asymptote) < math.pi / 2),
+        ],
+        [NONFINITE, TOP_GAIN, LOW_PHASE],
+        0,
+    )
+    poles = np.where(fault == 0, np.round(-np.where(fault == 0, winding, 0.0)), -1).astype(int)
+    return NyquistCount(poles, fault, phi)
+
+
 def nyquist(f_hz: np.ndarray, L: np.ndarray, integrators: int) -> NyquistResult:
     """Count the closed-loop poles outside the unit circle from the sampled open loop.
 
@@ -79,7 +145,8 @@ def nyquist(f_hz: np.ndarray, L: np.ndarray, integrators: int) -> NyquistResult:
     Below the lowest bin L is taken to keep its phase there while its magnitude grows to infinity
     (the integrators dominate at w -> 0): 1 + L then runs along a ray from infinity in direction
     arg L(f_min), without winding. Above the highest bin |L| < 0.5 is required, so 1 + L stays in the
-    right half plane up to Nyquist; otherwise the result is not certified.
+    right half plane up to Nyquist; otherwise the result is not certified. The count itself is
+    :func:`count_unstable_poles`.
     """
     f_hz = np.asarray(f_hz, dtype=float)
     L = np.asarray(L, dtype=complex)
@@ -87,34 +154,24 @@ def nyquist(f_hz: np.ndarray, L: np.ndarray, integrators: int) -> NyquistResult:
         raise ValueError(f"integrators must be 1 or 2 (got {integrators})")
     if f_hz.ndim != 1 or f_hz.shape != L.shape or f_hz.size < 2:
         raise ValueError("f_hz and L must be 1-D arrays of the same length >= 2")
-    if not np.all(np.isfinite(L)):
+    count = count_unstable_poles(L, integrators)
+    fault = int(count.fault)
+    if fault == NONFINITE:
         return NyquistResult(-1, False, "L has non-finite bins")
-    if abs(L[-1]) >= _TOP_GAIN:
+    if fault == TOP_GAIN:
         return NyquistResult(
             -1, False, f"|L| at the highest bin ({f_hz[-1]:.0f} Hz) is {abs(L[-1]):.2f}, not < {_TOP_GAIN}"
         )
-    k = integrators
-    asymptote = -k * math.pi / 2
-    # w = 0+ to the lowest bin: from the asymptote to arg L(f_min) at infinite |L| (the branch of
-    # arg L nearest the asymptote), then along the ray to 1 + L(f_min).
-    phi = float(np.angle(L[0]))
-    phi += 2 * math.pi * round((asymptote - phi) / (2 * math.pi))
-    if abs(phi - asymptote) >= math.pi / 2:
+    if fault == LOW_PHASE:
         return NyquistResult(
             -1,
             False,
-            f"the phase of L at the lowest bin ({math.degrees(phi):.0f} deg) is not within 90 deg of "
-            f"the integrators' {math.degrees(asymptote):.0f} deg",
+            f"the phase of L at the lowest bin ({math.degrees(float(count.low_phase_rad)):.0f} deg) is not "
+            f"within 90 deg of the integrators' {math.degrees(-integrators * math.pi / 2):.0f} deg",
         )
-    one_plus = 1.0 + L
-    start = phi + _wrap(float(np.angle(one_plus[0])) - phi)
-    # across the bins: unwrapped phase of 1 + L
-    phase = np.unwrap(np.angle(one_plus))
-    change = start - phase[0] + float(phase[-1]) - asymptote
-    winding = (2 * change - k * math.pi) / (2 * math.pi)  # counter-clockwise turns of the whole contour
-    return NyquistResult(int(round(-winding)), True)
+    return NyquistResult(int(count.unstable_poles), True)
 
 
-def _wrap(angle: float) -> float:
+def _wrap(angle: np.ndarray) -> np.ndarray:
     """`angle` wrapped to (-pi, pi]."""
-    return math.pi - (math.pi - angle) % (2 * math.pi)
+    return math.pi - np.mod(math.pi - angle, 2 * math.pi)

@@ -97,6 +97,9 @@ DRIVE_STATUS_STATE = ObjectAddress(0x2130, 1)
 DRIVE_STATUS_FAULTS = ObjectAddress(0x2130, 2)
 DRIVE_STATUS_TICK = ObjectAddress(0x2130, 3)
 DRIVE_STATUS_LAST_ERROR = ObjectAddress(0x2130, 4)
+LOAD_TORQUE = ObjectAddress(0x2140, 1)  # diagnostic load torque, Nm (REAL32 rw)
+LOAD_TORQUE_LIMIT = ObjectAddress(0x2140, 2)  # its bound, the motor's peak torque kt * i_max, Nm
+LOAD_TORQUE_MASS = ObjectAddress(0x2140, 3)  # the mass it acts on, 0 = motor (the last: the load)
 
 PARAMETER_INDICES = range(0x2000, 0x2100)
 """Where the parameter table's records live (one RECORD per group)."""

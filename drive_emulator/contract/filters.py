@@ -14,6 +14,7 @@ from __future__ import annotations
 
 import dataclasses
 import math
+from collections.abc import Mapping
 from dataclasses import dataclass
 from numbers import Real
 from typing import Any
@@ -27,8 +28,10 @@ __all__ = [
     "FILTER_TYPES",
     "FilterError",
     "FilterSpec",
+    "coefficient_response",
     "continuous_tf",
     "discrete_coefficients",
+    "discrete_coefficients_batch",
     "discrete_response",
     "filter_signal",
     "prewarp_rad_s",
@@ -174,6 +177,83 @@ def validate_filter(spec: FilterSpec) -> None:
             )
 
 
+def _prototype(kind: str, p: Mapping[str, Any]) -> tuple[list[Any], list[Any]]:
+    """Coefficients of F(s) = b(s)/a(s) for the fields `p` of a `kind` filter, highest power first.
+
+    Each coefficient is a float or an array broadcast over the fields' arrays (a batch of filters)."""
+    if kind == "off":
+        return [1.0], [1.0]
+    if kind == "lag1":
+        wZ, wP = _TWO_PI * p["fZ"], _TWO_PI * p["fP"]
+        # (s + wZ)/(s + wP) * wP/wZ: the factor makes the DC gain 1
+        k = wP / wZ
+        return [k, k * wZ], [1.0, wP]
+    if kind == "lag2":
+        wZ, wP = _TWO_PI * p["fZ"], _TWO_PI * p["fP"]
+        k = (wP / wZ) ** 2
+        return [k, k * 2.0 * p["DZ"] * wZ, k * wZ * wZ], [1.0, 2.0 * p["DP"] * wP, wP * wP]
+    if kind == "notch":
+        wN = _TWO_PI * p["fN"]
+        return [1.0, 2.0 * p["Dz"] * wN, wN * wN], [1.0, 2.0 * p["Dp"] * wN, wN * wN]
+    wP = _TWO_PI * p["fP"]
+    if kind == "lowpass1":
+        return [wP], [1.0, wP]
+    if kind == "lowpass2":
+        return [wP * wP], [1.0, 2.0 * p["DP"] * wP, wP * wP]
+    raise FilterError(f"filter type {kind!r} is not one of: {', '.join(FILTER_TYPES)}")
+
+
+def _prewarp(kind: str, p: Mapping[str, Any]) -> Any:
+    """The Tustin match frequency of :func:`prewarp_rad_s` for fields `p` (floats or arrays), rad/s."""
+    if kind in ("lag1", "lag2"):
+        return _TWO_PI * np.sqrt(p["fZ"] * p["fP"])
+    if kind == "notch":
+        return _TWO_PI * p["fN"]
+    if kind in ("lowpass1", "lowpass2"):
+        return _TWO_PI * p["fP"]
+    return math.nan
+
+
+def _tustin(kind: str, p: Mapping[str, Any], ts: float) -> np.ndarray:
+    """``[b0, b1, b2, a1, a2]`` of the prewarped Tustin map of the prototype, shape (..., 5).
+
+    Substitutes s = K (z - 1)/(z + 1) with K = w0 / tan(w0 ts / 2); no range checks here."""
+    if kind == "off":
+        return np.array([1.0, 0.0, 0.0, 0.0, 0.0])
+    w0 = _prewarp(kind, p)
+    K = w0 / np.tan(0.5 * w0 * ts)
+    b, a = _prototype(kind, p)
+    order = len(a) - 1
+    # Pad the numerator to the denominator's order (low passes have a constant numerator).
+    b = [0.0] * (order + 1 - len(b)) + b
+    if order == 1:
+        # (c1 s + c0)/(d1 s + d0) with s = K (z-1)/(z+1), times (z+1)/(z+1):
+        # [(c1 K + c0) + (c0 - c1 K) z^-1] / [(d1 K + d0) + (d0 - d1 K) z^-1]
+        c1, c0 = b
+        d1, d0 = a
+        a0 = d1 * K + d0
+        coeffs = [(c1 * K + c0) / a0, (c0 - c1 * K) / a0, 0.0, (d0 - d1 * K) / a0, 0.0]
+    else:
+        # (c2 s^2 + c1 s + c0)/(d2 s^2 + d1 s + d0), times (z+1)^2/(z+1)^2, per power of z^-1:
+        # z^0: c2 K^2 + c1 K + c0;  z^-1: 2 (c0 - c2 K^2);  z^-2: c2 K^2 - c1 K + c0
+        c2, c1, c0 = b
+        d2, d1, d0 = a
+        K2 = K * K
+        a0 = d2 * K2 + d1 * K + d0
+        coeffs = [
+            (c2 * K2 + c1 * K + c0) / a0,
+            2.0 * (c0 - c2 * K2) / a0,
+            (c2 * K2 - c1 * K + c0) / a0,
+            2.0 * (d0 - d2 * K2) / a0,
+            (d2 * K2 - d1 * K + d0) / a0,
+        ]
+    return np.stack(np.broadcast_arrays(*coeffs), axis=-1).astype(float)
+
+
+def _fields(spec: FilterSpec) -> dict[str, float]:
+    return {name: getattr(spec, name) for name in FILTER_FIELDS}
+
+
 def continuous_tf(spec: FilterSpec) -> tuple[np.ndarray, np.ndarray]:
     """Continuous prototype F(s) = b(s)/a(s) of ``spec`` (drive-model.md).
 
@@ -189,29 +269,7 @@ def continuous_tf(spec: FilterSpec) -> tuple[np.ndarray, np.ndarray]:
         The low passes' numerators are the constant only (``[wP]`` and ``[wP^2]``).
     """
     validate_filter(spec)
-    t = spec.type
-    if t == "off":
-        b, a = [1.0], [1.0]
-    elif t == "lag1":
-        wZ, wP = _TWO_PI * spec.fZ, _TWO_PI * spec.fP
-        # (s + wZ)/(s + wP) * wP/wZ: the factor makes the DC gain 1
-        k = wP / wZ
-        b, a = [k, k * wZ], [1.0, wP]
-    elif t == "lag2":
-        wZ, wP = _TWO_PI * spec.fZ, _TWO_PI * spec.fP
-        k = (wP / wZ) ** 2
-        b = [k, k * 2.0 * spec.DZ * wZ, k * wZ * wZ]
-        a = [1.0, 2.0 * spec.DP * wP, wP * wP]
-    elif t == "notch":
-        wN = _TWO_PI * spec.fN
-        b = [1.0, 2.0 * spec.Dz * wN, wN * wN]
-        a = [1.0, 2.0 * spec.Dp * wN, wN * wN]
-    elif t == "lowpass1":
-        wP = _TWO_PI * spec.fP
-        b, a = [wP], [1.0, wP]
-    else:  # lowpass2; validate_filter has excluded anything else
-        wP = _TWO_PI * spec.fP
-        b, a = [wP * wP], [1.0, 2.0 * spec.DP * wP, wP * wP]
+    b, a = _prototype(spec.type, _fields(spec))
     return np.array(b, dtype=float), np.array(a, dtype=float)
 
 
@@ -222,14 +280,7 @@ def prewarp_rad_s(spec: FilterSpec) -> float:
     wP for the low passes, and nan for ``off`` (nothing to discretise).
     """
     validate_filter(spec)
-    t = spec.type
-    if t in ("lag1", "lag2"):
-        return _TWO_PI * math.sqrt(spec.fZ * spec.fP)
-    if t == "notch":
-        return _TWO_PI * spec.fN
-    if t in ("lowpass1", "lowpass2"):
-        return _TWO_PI * spec.fP
-    return math.nan
+    return float(_prewarp(spec.type, _fields(spec)))
 
 
 def _check_ts(ts: float) -> float:
@@ -270,47 +321,74 @@ def discrete_coefficients(spec: FilterSpec, ts: float) -> np.ndarray:
     """
     validate_filter(spec)
     ts = _check_ts(ts)
-    if spec.type == "off":
-        return np.array([1.0, 0.0, 0.0, 0.0, 0.0])
-    w0 = prewarp_rad_s(spec)
-    half = 0.5 * w0 * ts
-    if half >= 0.5 * math.pi:
+    if spec.type != "off":
+        w0 = prewarp_rad_s(spec)
+        if 0.5 * w0 * ts >= 0.5 * math.pi:
+            raise FilterError(
+                f"filter {spec.type!r}: prewarp frequency {w0 / _TWO_PI:g} Hz is at or above the Nyquist "
+                f"frequency {0.5 / ts:g} Hz of ts = {ts:g} s"
+            )
+    return _tustin(spec.type, _fields(spec), ts)
+
+
+def discrete_coefficients_batch(kind: str, params: Mapping[str, Any], ts: float) -> np.ndarray:
+    """:func:`discrete_coefficients` for many filters of one type at once.
+
+    Parameters
+    ----------
+    kind : str
+        One of :data:`FILTER_TYPES`.
+    params : mapping
+        Exactly the fields :data:`FIELDS_USED` lists for `kind` (Hz for ``f*``, 1 for ``D*``), each an
+        array of one shape (c,) (or broadcastable to a common one).
+    ts : float
+        Sample time, s.
+
+    Returns
+    -------
+    numpy.ndarray
+        Shape (c, 5), row i equal to ``discrete_coefficients(FilterSpec(kind, **row i of params), ts)``.
+        A row whose fields are not finite, out of :data:`FIELD_RANGES` or put the prewarp frequency
+        at or above Nyquist is NaN (a batch holds candidates a search may place anywhere). ``off``
+        gives one row ``[1, 0, 0, 0, 0]`` of shape (1, 5), to broadcast.
+
+    Raises
+    ------
+    FilterError
+        For an unknown type, a bad ts, or fields missing from or foreign to `kind`.
+    """
+    if kind not in FILTER_TYPES:
+        raise FilterError(f"filter type {kind!r} is not one of: {', '.join(FILTER_TYPES)}")
+    ts = _check_ts(ts)
+    used = FIELDS_USED[kind]
+    if set(params) != set(used):
         raise FilterError(
-            f"filter {spec.type!r}: prewarp frequency {w0 / _TWO_PI:g} Hz is at or above the Nyquist "
-            f"frequency {0.5 / ts:g} Hz of ts = {ts:g} s"
+            f"a {kind!r} filter takes the fields ({', '.join(used)}), got ({', '.join(params)})"
         )
-    K = w0 / math.tan(half)
-    b, a = continuous_tf(spec)
-    order = len(a) - 1
-    # Pad the numerator to the denominator's order (low passes have a constant numerator).
-    b = np.concatenate([np.zeros(order + 1 - len(b)), b])
-    if order == 1:
-        # (c1 s + c0)/(d1 s + d0) with s = K (z-1)/(z+1), times (z+1)/(z+1):
-        # [(c1 K + c0) + (c0 - c1 K) z^-1] / [(d1 K + d0) + (d0 - d1 K) z^-1]
-        c1, c0 = b
-        d1, d0 = a
-        a0 = d1 * K + d0
-        coeffs = [(c1 * K + c0) / a0, (c0 - c1 * K) / a0, 0.0, (d0 - d1 * K) / a0, 0.0]
-    else:
-        # (c2 s^2 + c1 s + c0)/(d2 s^2 + d1 s + d0), times (z+1)^2/(z+1)^2, per power of z^-1:
-        # z^0: c2 K^2 + c1 K + c0;  z^-1: 2 (c0 - c2 K^2);  z^-2: c2 K^2 - c1 K + c0
-        c2, c1, c0 = b
-        d2, d1, d0 = a
-        K2 = K * K
-        a0 = d2 * K2 + d1 * K + d0
-        coeffs = [
-            (c2 * K2 + c1 * K + c0) / a0,
-            2.0 * (c0 - c2 * K2) / a0,
-            (c2 * K2 - c1 * K + c0) / a0,
-            2.0 * (d0 - d2 * K2) / a0,
-            (d2 * K2 - d1 * K + d0) / a0,
-        ]
-    return np.array(coeffs, dtype=float)
+    if kind == "off":
+        return _tustin(kind, {}, ts)[None, :]
+    values = np.broadcast_arrays(*(np.atleast_1d(np.asarray(params[name], float)) for name in used))
+    arrays = dict(zip(used, values, strict=True))
+    valid = np.ones(arrays[used[0]].shape, bool)
+    for name, value in arrays.items():
+        lo, hi, _ = FIELD_RANGES[name]
+        valid &= np.isfinite(value) & (value >= lo) & (value <= hi)
+    # invalid rows get harmless fields for the arithmetic, then NaN
+    safe = {name: np.where(valid, value, FIELD_RANGES[name][0]) for name, value in arrays.items()}
+    valid &= 0.5 * _prewarp(kind, safe) * ts < 0.5 * math.pi
+    coefficients = _tustin(kind, safe, ts)
+    coefficients[~valid] = np.nan
+    return coefficients
 
 
-def _coefficient_response(coefficients: np.ndarray, f_hz: np.ndarray, ts: float) -> np.ndarray:
-    b0, b1, b2, a1, a2 = np.asarray(coefficients, dtype=float)
-    zi = np.exp(-1j * _TWO_PI * np.asarray(f_hz, dtype=float) * ts)  # z^-1
+def coefficient_response(coefficients: np.ndarray, f_hz: np.ndarray, ts: float) -> np.ndarray:
+    """H(z) at z = exp(j 2 pi f ts) of biquads ``[b0, b1, b2, a1, a2]``, shape (..., 5).
+
+    The result has shape ``coefficients.shape[:-1] + f_hz.shape`` (one response per biquad)."""
+    c = np.asarray(coefficients, dtype=float)
+    f_hz = np.asarray(f_hz, dtype=float)
+    b0, b1, b2, a1, a2 = (v.reshape(v.shape + (1,) * f_hz.ndim) for v in np.moveaxis(c, -1, 0))
+    zi = np.exp(-1j * _TWO_PI * f_hz * ts)  # z^-1
     return (b0 + zi * (b1 + zi * b2)) / (1.0 + zi * (a1 + zi * a2))
 
 
@@ -331,7 +409,7 @@ def discrete_response(spec: FilterSpec, f_hz: np.ndarray, ts: float) -> np.ndarr
     numpy.ndarray
         H(z) at z = exp(j 2 pi f ts), complex, dimensionless.
     """
-    return _coefficient_response(discrete_coefficients(spec, ts), f_hz, ts)
+    return coefficient_response(discrete_coefficients(spec, ts), f_hz, ts)
 
 
 def filter_signal(coefficients: np.ndarray, x: np.ndarray) -> np.ndarray:

@@ -59,17 +59,24 @@ def plant_response(plant: Plant, f_hz: np.ndarray) -> np.ndarray:
     f_hz = np.asarray(f_hz, dtype=float)
     z = np.exp(1j * 2 * np.pi * f_hz * TS_V)
     identity = np.eye(phi.shape[0])
-    theta = np.array([np.linalg.solve(zk * identity - phi, gamma)[1] for zk in z.ravel()]).reshape(z.shape)
+    # one batched solve of (z I - Phi) x = Gamma for every frequency
+    systems = z.reshape(-1, 1, 1) * identity - phi
+    rhs = np.broadcast_to(gamma.astype(complex), (systems.shape[0], gamma.size))[..., None]
+    theta = np.linalg.solve(systems, rhs)[:, 1, 0].reshape(z.shape)
     return (1.0 - 1.0 / z) / TS_V * theta / z
 
 
-def pi_response(kp: float, tn_s: float, f_hz: np.ndarray) -> np.ndarray:
+def pi_response(kp: float | np.ndarray, tn_s: float | np.ndarray, f_hz: np.ndarray) -> np.ndarray:
     """The discrete velocity PI ``Kp (e + Ts_v/Tn sum e)`` = ``Kp (1 + Ts_v/Tn / (1 - z^-1))``.
 
-    Tn = 0: proportional only."""
+    Tn <= 0: proportional only. `kp` and `tn_s` may be arrays that broadcast against `f_hz` (shape
+    (c, 1) against (n,) gives c controllers' responses, (c, n))."""
     z = np.exp(1j * 2 * np.pi * np.asarray(f_hz, dtype=float) * TS_V)
-    integral = TS_V / tn_s / (1.0 - 1.0 / z) if tn_s > 0 else 0.0
-    return kp * (1.0 + integral)
+    tn_s = np.asarray(tn_s, dtype=float)
+    integral_on = tn_s > 0
+    with np.errstate(divide="ignore", invalid="ignore"):  # f = 0 is the sum's pole; P only drops the term
+        integral = TS_V / np.where(integral_on, tn_s, 1.0) * (1.0 / (1.0 - 1.0 / z))
+    return kp * (1.0 + np.where(integral_on, integral, 0.0))
 
 
 def filter_chain_response(filters: list[FilterSpec] | tuple[FilterSpec, ...], f_hz: np.ndarray) -> np.ndarray:

@@ -9,6 +9,7 @@ kg m^2, s); frequencies in Hz.
 
 from __future__ import annotations
 
+import dataclasses
 import math
 import os
 import tomllib
@@ -202,6 +203,23 @@ class Plant:
     def total_inertia(self) -> float:
         """Sum of all inertias, kg m^2 (the rigid-body inertia seen at low frequency)."""
         return float(np.sum(self.inertias()))
+
+    def varied(self, load_inertia: float = 1.0, stiffness: float = 1.0) -> Plant:
+        """This plant with every load inertia times `load_inertia` and every coupling stiffness
+        times `stiffness` (dampings, friction and the motor kept): the machine's payload and
+        compliance changing, the robustness rule's variants."""
+        if not (load_inertia > 0 and stiffness > 0):
+            raise ValueError(
+                f"load_inertia and stiffness factors must be > 0 (got {load_inertia:g}, {stiffness:g})"
+            )
+        loads = tuple(dataclasses.replace(ld, J=ld.J * load_inertia, c=ld.c * stiffness) for ld in self.loads)
+        factors = []
+        if load_inertia != 1.0:
+            factors.append(f"J_L x{load_inertia:g}")
+        if stiffness != 1.0:
+            factors.append(f"c x{stiffness:g}")
+        name = self.name if not factors else f"{self.name} ({', '.join(factors)})"
+        return dataclasses.replace(self, name=name, loads=loads)
 
 
 # ----------------------------------------------------------------------------------------------
