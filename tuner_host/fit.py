@@ -22,6 +22,7 @@ from drive_emulator.contract.filters import FilterSpec
 from drive_emulator.contract.model import filter_chain_response, pi_response, plant_response
 from drive_emulator.contract.plant import Plant, plant_from_dict
 
+from .frf import MIN_COHERENCE
 from .metrics import clear_bandwidth_bin, loop_metrics
 
 __all__ = [
@@ -336,7 +337,7 @@ def resonance_peaks(
     coherence: np.ndarray | None,
     filters: Sequence[FilterSpec] = (),
     min_prominence_db: float = 3.0,
-    min_coherence: float = 0.5,
+    min_coherence: float = MIN_COHERENCE,
 ) -> tuple[np.ndarray, np.ndarray]:
     """Resonances: the prominent local peaks of |G F| f (the rigid body's integrator divided out)
     over the bins with coherence >= `min_coherence`; their frequencies (Hz) and prominences (dB)."""
@@ -355,7 +356,7 @@ def propose_hf_filter(
     design_fn: DesignFn,
     peaking_db: float = 1.0,
     min_prominence_db: float = 3.0,
-    min_coherence: float = 0.5,
+    min_coherence: float = MIN_COHERENCE,
 ) -> FilterSpec | None:
     """A notch or a second-order low pass at a high-frequency resonance, if it widens the loop.
 

@@ -17,7 +17,10 @@ import numpy as np
 from drive_emulator.contract.excitation import ExcitationSpec, excitation_sequence
 from drive_emulator.contract.timing import TS_V
 
-__all__ = ["LoopMeasurement", "estimate_loop", "naive_open_loop", "regenerate_excitation"]
+__all__ = ["MIN_COHERENCE", "LoopMeasurement", "estimate_loop", "naive_open_loop", "regenerate_excitation"]
+
+MIN_COHERENCE = 0.5
+"""Bins below this coherence are not relied on (designs, fits, peaking readings, robustness)."""
 
 
 @dataclass(frozen=True)

@@ -47,11 +47,11 @@ from drive_emulator.contract.model import plant_response
 from drive_emulator.contract.plant import DriveHardware, Load, Motor, Plant, mechanical_state_space
 
 from .fit import MotorData
+from .frf import MIN_COHERENCE
 from .inertia import estimate_inertia
 
 __all__ = ["MechanicsFit", "fit_mechanics"]
 
-MIN_COHERENCE = 0.5
 """Bins below this coherence are not trusted (the robustness check's threshold)."""
 MAX_MASSES = 3
 Z95 = 1.959963984540054

@@ -20,6 +20,7 @@ from drive_emulator.contract.filters import FilterSpec
 from drive_emulator.contract.model import filter_chain_response, pi_response
 from drive_emulator.contract.timing import TS_V
 
+from .frf import MIN_COHERENCE
 from .metrics import LoopMetrics, loop_metrics, peak_db
 
 __all__ = ["PIDesign", "design_pi", "predict", "rescaled"]
@@ -128,7 +129,7 @@ def design_pi(
     filters: Sequence[FilterSpec] = (),
     peaking_db: float = 1.0,
     coherence: np.ndarray | None = None,
-    min_coherence: float = 0.5,
+    min_coherence: float = MIN_COHERENCE,
     tn_min_s: float = 2.5e-4,
     tn_max_s: float = 10.0,
 ) -> PIDesign:

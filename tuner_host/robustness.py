@@ -22,6 +22,7 @@ from drive_emulator.contract.model import filter_chain_response, pi_response, pl
 from drive_emulator.contract.plant import Plant
 
 from .evaluator import assess_batch
+from .frf import MIN_COHERENCE
 from .mechanics import MechanicsFit
 from .pi_design import PIDesign
 from .rule import PEAKING_SLACK_DB, VARIANT_FACTORS
@@ -122,7 +123,7 @@ def assess(
     variants: tuple[PlantVariant, ...],
     design: PIDesign,
     coherence: np.ndarray | None = None,
-    min_coherence: float = 0.5,
+    min_coherence: float = MIN_COHERENCE,
     kp: float | None = None,
 ) -> Robustness:
     """Peaking and Nyquist stability of `design` (its Kp, or `kp`) on each plant variant (the batch

@@ -27,15 +27,15 @@ from collections.abc import Callable
 
 import numpy as np
 
+from ..frf import MIN_COHERENCE
 from ..metrics import peak_db
 from ..pi_design import PIDesign, predict
 from ..rule import MIN_INTEGRAL_SHARE
 from ..search import SearchBudget, SearchResult, search, search_bins
 from . import StrategyResult, TuningProblem
 
-__all__ = ["MIN_COHERENCE", "RobustStrategy", "structures_for"]
+__all__ = ["RobustStrategy", "structures_for"]
 
-MIN_COHERENCE = 0.5
 """Bins below this coherence do not bound the peaking (unreliable data)."""
 BUDGET = SearchBudget(population=24, generations=25, seeds=(0,), refine_iterations=20)
 """Per structure, on the thinned bins (then refined on all of them)."""
