@@ -133,6 +133,10 @@ class Pacer:
             step(n)
             if between_chunks is not None:
                 between_chunks()
+            if period is None:
+                # free-running: give the interpreter to the host's threads between chunks, as a real
+                # drive takes no CPU from its host (else this loop holds it for whole switch intervals)
+                time.sleep(0)
             if period is not None and time.perf_counter() > start + (chunk + 1) * period:
                 self._overruns += 1
             self._ticks += n

@@ -162,6 +162,25 @@ class PrbsMeasurement:
     def bins(self) -> np.ndarray:
         return excited_bins(self.spec)
 
+    def capture(self):
+        """The record as the session's ``procedure.Capture`` (every whole period, nothing lost)."""
+        from tuner_host.frf import regenerate_excitation
+        from tuner_host.procedure import Capture
+
+        s = self.signals
+        start = int(s.tick[0])
+        return Capture(
+            tick=s.tick,
+            e=s.e,
+            v=s.v,
+            excitation=regenerate_excitation(self.spec, s.tick, start),
+            start_tick=start,
+            period_ticks=self.period_ticks,
+            periods=s.tick.size // self.period_ticks,
+            lost=0,
+            spec=self.spec,
+        )
+
     def estimate(self, keep: np.ndarray | None = None, tick: np.ndarray | None = None):
         """The host's estimate (``tuner_host.frf.estimate_loop``, the regenerated PRBS as instrument)
         of the samples selected by `keep`, at `tick` (the recorded ticks unless given)."""
@@ -183,9 +202,11 @@ def prbs_measurement(
     periods: int = 6,
     amplitude: float = 15.0,
     seed: int = 1,
+    velocity_offset: float = 0.0,
 ) -> PrbsMeasurement:
     """Run the offline firmware on `plant` for `periods` PRBS periods (the first is the transient the
-    estimate skips) with gains `kp` (A/(rad/s)), `tn` (s, 0: integral off) and `filters` in the slots."""
+    estimate skips) with gains `kp` (A/(rad/s)), `tn` (s, 0: integral off) and `filters` in the slots,
+    at `velocity_offset` rad/s (in motion: the excitation starts with a step to it)."""
     period = (1 << bits) - 1
     spec = ExcitationSpec(kind="prbs", amplitude=amplitude, prbs_bits=bits, prbs_divider=1)
     settings: dict[str, object] = {
@@ -193,6 +214,7 @@ def prbs_measurement(
         "excitation.amplitude": amplitude,
         "excitation.prbs_bits": bits,
         "excitation.prbs_divider": 1,
+        "excitation.velocity_offset": velocity_offset,
         # the drive stops the excitation after max_duration_s (default 60 s); the regenerated one would not
         "excitation.max_duration_s": periods * period * TS_V + 1.0,
         "velocity_loop.Kp": kp,

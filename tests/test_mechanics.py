@@ -260,3 +260,39 @@ def test_rigid_fit_varies_the_rigidly_coupled_load() -> None:
     for variant, a in zip(variants, VARIANT_FACTORS, strict=True):
         payload = dataclasses.replace(plant, motor=dataclasses.replace(plant.motor, J=motor.J * (1 + 2 * a)))
         np.testing.assert_allclose(variant.G, plant_response(payload, f), rtol=1e-6)
+
+
+@pytest.mark.parametrize("lowest_hz", [None, 500.0, 40.0, 12.0, 9.0, 3.0, 0.1])
+def test_bits_for_gives_the_shortest_prbs_with_a_tenth_of_the_lowest_mode(lowest_hz):
+    from tuner_host.procedure import MAX_PRBS_BITS, bits_for
+
+    bits = bits_for(lowest_hz, 11)
+    if lowest_hz is None:
+        assert bits == 11
+        return
+    # the smallest register length from 11 on whose bin spacing 1 / (N Ts) is at most lowest / 10
+    resolution = {b: 1 / (((1 << b) - 1) * TS_V) for b in range(11, MAX_PRBS_BITS + 1)}
+    fine = [b for b, df in resolution.items() if df <= lowest_hz / 10]
+    assert bits == (min(fine) if fine else MAX_PRBS_BITS)
+
+
+def test_ranging_resolution_measures_finer_where_a_mode_hides_below_the_ranging_bins():
+    """The ranging's 9-bit grid (7.8 Hz bins) shows the 1:9 plant's anti-resonance (40 Hz: 11 bits
+    are fine enough), not the 1:48 plant's at 12 Hz (no chain fits its first bins): one bit more; at
+    standstill with friction (``nonlinear``) a failed fit says nothing about the resolution."""
+    from tuner_host.procedure import ranging_resolution
+
+    results = {}
+    for stem in ("two-mass-1to9", "two-mass-1to48"):
+        plant = plant_named(stem)
+        m = prbs_measurement(plant, bits=9, periods=3, amplitude=10.0).estimate()
+        motor = MotorData.from_plant(plant)
+        results[stem] = (
+            ranging_resolution(m, KP_MEAS, motor, 11),
+            ranging_resolution(m, KP_MEAS, motor, 11, nonlinear=True),
+        )
+    (bits_19, why_19), _ = results["two-mass-1to9"]
+    assert bits_19 == 11 and "anti-resonance near 40" in why_19
+    (bits_148, why_148), (bits_148_nonlinear, _) = results["two-mass-1to48"]
+    assert bits_148 == 12 and "no chain fits" in why_148
+    assert bits_148_nonlinear == 11

@@ -18,7 +18,14 @@ from drive_emulator.contract.model import closed_loop_response, open_loop_respon
 from drive_emulator.contract.plant import Plant
 from drive_emulator.contract.timing import TS_V
 from tuner_host.logfile import read_log
-from tuner_host.procedure import REGIME_Z_LIMIT, quantisation_variance, regime_check, regime_pair
+from tuner_host.procedure import (
+    REGIME_Z_LIMIT,
+    linear_amplitude,
+    quantisation_variance,
+    regime_check,
+    regime_pair,
+    settle_periods,
+)
 from tuner_host.replay import Frames, replay_frames
 
 TARGET_DB = 1.0
@@ -65,6 +72,15 @@ def test_default_session_on_friction_measures_in_motion_and_holds_on_the_linear_
     assert regime["text"] in report["messages"] and check["text"] in report["messages"]
     assert 0 < report["timing"]["travel_rad"] <= 500.0
     assert report["timing"]["drive_time_s"] <= 10.0
+    # measured at the amplitude that keeps the coupling preloaded in motion
+    motion = regime["motion"]
+    assert motion is not None and motion["text"] in report["messages"]
+    assert motion["chosen_amplitude"] < motion["amplitude"]
+    assert (
+        report["measurement"]["excitation"]["amplitude"] == regime["amplitude"] == motion["chosen_amplitude"]
+    )
+    # so the chain fitted to it is the plant's linear part: c = 74.0 Nm/rad, f_AR = 50 Hz
+    assert report["mechanics"]["couplings"][0]["c"]["value"] == pytest.approx(74.022, rel=0.02)
     # the acceptance figure: the tuning on the plant's linear part keeps the target within 0.5 dB
     peak = peaking_db(linear_part(plant_named("two-mass-1to5-friction-backlash")), report["result"])
     print(f"peaking on the linear part {peak:.2f} dB")
@@ -157,3 +173,51 @@ def test_regime_pair_is_the_last_measurement_and_the_latest_at_another_amplitude
     assert regime_pair([(8.0, m), (32.0, m)]) == (0, 1)
     assert regime_pair([(2.0, m), (8.0, m), (32.0, m), (32.0, m)]) == (1, 3)  # a repeat at one amplitude
     assert regime_pair([(32.0, m)]) is None and regime_pair([]) is None
+
+
+def _linear_error_db(plant: Plant, m, kp: float, band: tuple[float, float]) -> float:
+    """90th percentile over the bins in `band` (Hz) of |20 log10 |L / L_exact||, L_exact the linear
+    part's exact P-only loop (contract.model)."""
+    f = m.freq_hz
+    k = (f >= band[0]) & (f <= band[1])
+    exact = kp * plant_response(linear_part(plant), f[k])
+    return float(np.percentile(np.abs(20 * np.log10(np.abs(m.L[k] / exact))), 90))
+
+
+def test_linear_amplitude_in_motion_keeps_the_coupling_preloaded():
+    """In motion at 32 rad/s the friction plant's response still depends on the amplitude (the
+    excitation's torque opens the backlash against the load friction's preload): against its linear
+    part the loop misses by dB near the modes. ``linear_amplitude`` reads the friction current and the
+    excitation's current from one short settled measurement, and at the amplitude it chooses the loop
+    in motion is the linear part's within a few tenths of a dB."""
+    plant = plant_named("two-mass-1to5-friction-backlash")
+    kp = float(np.float32(2 * math.pi * 20 * plant.motor.J / plant.motor.kt))
+    offset, amplitude = 32.0, 32.0
+    short = prbs_measurement(
+        plant, kp=kp, bits=9, periods=1 + settle_periods(511), amplitude=amplitude, velocity_offset=offset
+    )
+    motion = linear_amplitude(short.capture(), kp)
+    # the load's 0.1 Nm and the motor's 0.02 Nm of Coulomb friction, as current
+    assert motion["friction_current"] == pytest.approx(0.12 / plant.motor.kt, rel=0.05)
+    chosen = motion["chosen_amplitude"]
+    assert chosen < amplitude and motion["current_peak"] * chosen / amplitude <= motion["friction_current"]
+    band = (20.0, 300.0)
+    errors = {}
+    for a in (amplitude, chosen):
+        m = prbs_measurement(plant, kp=kp, bits=11, periods=3, amplitude=a, velocity_offset=offset).estimate()
+        errors[a] = _linear_error_db(plant, m, kp, band)
+    print(errors)
+    assert errors[amplitude] > 1.0
+    assert errors[chosen] < 0.3
+
+
+def test_linear_amplitude_keeps_an_amplitude_below_the_friction():
+    """A capture whose excitation current stays below the friction current is not halved."""
+    plant = plant_named("two-mass-1to5-friction-backlash")
+    kp = float(np.float32(2 * math.pi * 20 * plant.motor.J / plant.motor.kt))
+    short = prbs_measurement(
+        plant, kp=kp, bits=9, periods=1 + settle_periods(511), amplitude=2.0, velocity_offset=32.0
+    )
+    motion = linear_amplitude(short.capture(), kp)
+    assert motion["current_peak"] <= motion["friction_current"]
+    assert motion["chosen_amplitude"] == 2.0 and "stays below the friction preload" in motion["text"]

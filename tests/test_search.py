@@ -24,6 +24,7 @@ from tuner_host.rule import (
 )
 from tuner_host.search import SearchBudget, search, search_bins
 from tuner_host.stability import integrators, nyquist
+from tuner_host.strategies.robust import BIN_MARGIN_DB
 
 TARGET_DB = 1.0
 NOMINAL_TOLERANCE_DB = 1e-3  # a design placed on the target may touch it to rounding
@@ -116,6 +117,10 @@ def test_search_finds_the_brute_force_optimum_of_a_pi_on_a_rigid_motor() -> None
     )
 
 
+BELT_TARGET_DB = TARGET_DB - BIN_MARGIN_DB  # as the robust strategy: read on a denser grid, a design
+# on the edge of the rule may peak a hair higher between the bins it was searched on
+
+
 @pytest.fixture(scope="module")
 def belt() -> tuple[np.ndarray, list[Plant], object]:
     """PI + lag2 searched on the belt drive and its truly varied plants."""
@@ -123,7 +128,7 @@ def belt() -> tuple[np.ndarray, list[Plant], object]:
     f = np.geomspace(0.5, 1999.0, 3000)
     plants = rule_plants(plant)
     G = np.vstack([plant_response(p, f) for p in plants])
-    result = search(f, G, ("lag2",), TARGET_DB, None, SearchBudget(30, 30, (0,), 30), search_bins(f, G))
+    result = search(f, G, ("lag2",), BELT_TARGET_DB, None, SearchBudget(30, 30, (0,), 30), search_bins(f, G))
     return f, plants, result
 
 
@@ -157,5 +162,5 @@ def test_search_design_keeps_the_rule_on_the_truly_varied_plants(belt) -> None:
 def test_search_is_deterministic(belt) -> None:
     f, plants, result = belt
     G = np.vstack([plant_response(p, f) for p in plants])
-    again = search(f, G, ("lag2",), TARGET_DB, None, SearchBudget(30, 30, (0,), 30), search_bins(f, G))
+    again = search(f, G, ("lag2",), BELT_TARGET_DB, None, SearchBudget(30, 30, (0,), 30), search_bins(f, G))
     assert (again.Kp, again.Tn, again.filters) == (result.Kp, result.Tn, result.filters)

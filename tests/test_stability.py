@@ -11,7 +11,7 @@ from hypothesis import assume, given, settings
 from hypothesis import strategies as st
 
 from drive_emulator.contract.timing import TS_V
-from tuner_host.stability import nyquist
+from tuner_host.stability import count_unstable_poles, nyquist
 
 F_GRID = np.geomspace(0.05, 0.999 / (2 * TS_V), 6000)
 
@@ -130,3 +130,66 @@ def test_loop_metrics_phase_starts_below_zero() -> None:
     at_crossover = np.interp(metrics.crossover_hz, f, phase)
     assert metrics.phase_margin_deg == pytest.approx(180 + at_crossover, abs=0.5)
     assert -90 < metrics.phase_margin_deg < 90
+
+
+def _unwrap_count(L: np.ndarray, k: int) -> int:
+    """Z of one loop by np.unwrap of arg(1 + L) over the bins (the half-turn rule), the branch at the
+    lowest bin chosen as nyquist() documents: an independent reading of count_unstable_poles."""
+    asymptote = -k * math.pi / 2
+    phi = np.angle(L[0])
+    phi += 2 * math.pi * np.round((asymptote - phi) / (2 * math.pi))
+    arg = np.unwrap(np.angle(1 + L))
+    start = phi + (math.pi - np.mod(math.pi - (arg[0] - phi), 2 * math.pi))
+    change = start + arg[-1] - arg[0] - asymptote
+    return int(np.round(-(2 * change - k * math.pi) / (2 * math.pi)))
+
+
+def test_batch_count_equals_the_closed_loop_roots_and_an_unwrapped_phase_on_random_loops() -> None:
+    # Random two-mass loops with random gains, integrals and delays (stable and unstable alike), all
+    # counted in one batch call as the evaluator does; each against the roots of 1 + L and against
+    # np.unwrap of arg(1 + L) on the same grid.
+    rng = np.random.default_rng(7)
+    loops, ks, roots = [], [], []
+    while len(loops) < 300:
+        ratio = float(rng.choice([0.0, 0.5, 2.9, 9.0]))
+        f_ar, d_z = float(rng.uniform(30, 600)), float(rng.uniform(0.02, 0.2))
+        if ratio and d_z * f_ar <= 0.5:
+            continue  # too sharp for the grid to follow arg(1 + L)
+        tn = float(rng.choice([0.0, 0.002, 0.01, 0.05]))
+        J = 1.5e-4
+        kp = 2 * math.pi * float(np.exp(rng.uniform(np.log(5), np.log(1500)))) * J
+        num, den = discrete_loop(J, ratio, f_ar, d_z, kp, tn, int(rng.integers(1, 3)))
+        L = response(num, den, F_GRID)
+        if not abs(L[-1]) < 0.5:
+            continue
+        loops.append(L)
+        ks.append(2 if tn > 0 else 1)
+        roots.append(unstable_roots(num, den))
+    L = np.array(loops)
+    count = count_unstable_poles(L, np.array(ks))
+    certified = count.fault == 0
+    assert certified.mean() > 0.9 and 0 < np.count_nonzero(count.unstable_poles > 0) < len(loops)
+    unwrapped = [_unwrap_count(row, k) for row, k in zip(L, ks, strict=True)]
+    assert np.array_equal(count.unstable_poles[certified], np.array(unwrapped)[certified])
+    assert np.array_equal(count.unstable_poles[certified], np.array(roots)[certified])
+
+
+def test_batch_count_follows_the_unwrap_rule_on_coarse_random_paths() -> None:
+    # Random paths of L on short grids, from |L| ~ 10^2..10^4 at the integrators' phase down to
+    # |L| < 0.5, with phase steps of up to about half a turn: 1 + L crosses the negative real axis
+    # many times, either way. On (loops, plants, bins) arrays the count equals np.unwrap's.
+    rng = np.random.default_rng(11)
+    c, v, n = 40, 5, 60
+    k = rng.integers(1, 3, (c, v))
+    log_r = np.linspace(rng.uniform(2, 4, (c, v)), rng.uniform(-6, -1, (c, v)), n, axis=-1)
+    log_r += rng.normal(0, 0.3, (c, v, n))
+    log_r[..., -1] = -1.0
+    steps = rng.normal(-0.2, rng.uniform(0.1, 1.0, (c, v, 1)), (c, v, n))
+    turn = -k[..., None] * math.pi / 2 + rng.uniform(-1.2, 1.2, (c, v, 1)) + np.cumsum(steps, axis=-1)
+    L = 10.0**log_r * np.exp(1j * turn)
+    count = count_unstable_poles(L, k)
+    unwrapped = np.array([[_unwrap_count(L[i, j], int(k[i, j])) for j in range(v)] for i in range(c)])
+    certified = count.fault == 0
+    assert np.count_nonzero(certified) > 150
+    assert len(set(unwrapped[certified])) > 3  # many windings, both ways
+    assert np.array_equal(count.unstable_poles[certified], unwrapped[certified])

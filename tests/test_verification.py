@@ -143,3 +143,73 @@ def test_the_replay_runs_the_live_sessions_verification_loop(tmp_path, monkeypat
     monkeypatch.undo()
     with pytest.raises(ReplayError, match="the replay accepts verification 1 .* the session measured again"):
         replay_frames(frames, 1, TARGET_DB, strategy="paper")
+
+
+def _noisy_closed_loop(noise_rad_s: float, seed: int):
+    """The montech plant's PI loop (crossover near 30 Hz, about 2.5 dB of peaking) measured offline with
+    a small PRBS and `noise_rad_s` of velocity noise, and its exact max |T|, dB."""
+    import dataclasses
+
+    from conftest import prbs_measurement
+
+    from drive_emulator.contract.model import closed_loop_response, open_loop_response
+
+    plant = plant_named("montech-belt")
+    plant = dataclasses.replace(plant, drive=dataclasses.replace(plant.drive, velocity_noise=noise_rad_s))
+    kp, tn = 0.15, 0.02
+    m = prbs_measurement(plant, kp=kp, tn=tn, bits=10, periods=5, amplitude=0.5, seed=seed).estimate()
+    f = np.geomspace(0.5, 1999.0, 20000)
+    exact = 20 * np.log10(np.max(np.abs(closed_loop_response(open_loop_response(plant, kp, tn, [], f)))))
+    return m, float(exact)
+
+
+def test_certain_peaking_is_not_lifted_by_noise_and_equals_the_peaking_without_it():
+    """With velocity noise the largest of a thousand noisy bins reads well above the loop's true
+    peaking; ``certain_peaking_db`` (each bin discounted by its scatter, Bonferroni over the bins)
+    stays at or below the truth and near it, on every seed; without noise it is the plain peaking."""
+    from tuner_host.metrics import peak_db
+
+    for seed in (1, 2, 3):
+        m, exact = _noisy_closed_loop(0.1, seed)
+        plain, certain = peak_db(m.L), verification.certain_peaking_db(m)
+        print(seed, exact, plain, certain)
+        assert plain > exact + 0.5  # the noise matters here
+        assert exact - 1.0 < certain <= exact + 0.1
+    m, exact = _noisy_closed_loop(0.0, 1)
+    assert verification.certain_peaking_db(m) == pytest.approx(peak_db(m.L), abs=0.02)
+    assert peak_db(m.L) == pytest.approx(exact, abs=0.1)
+
+
+def test_backing_off_a_design_with_filters_rewrites_them_from_the_measuring_loop(tmp_path, monkeypatch):
+    """Every verification fails (the rule tightened below any loop's 0 dB): each back-off writes the
+    filters again, which slot by slot under the written gain would pass through loops predicted
+    unstable; the session first takes the integral off and the gain down to the measuring Kp, so every
+    back-off is written and verified until the attempts run out."""
+    from sessions import tune
+
+    from tuner_host.client import DriveClient
+
+    writes: list[tuple[str, object]] = []
+    set_one = DriveClient.set
+
+    def recorded(self, name, value):
+        writes.append((name, value))
+        return set_one(self, name, value)
+
+    monkeypatch.setattr(DriveClient, "set", recorded)
+    monkeypatch.setattr(verification, "MAX_PEAKING_EXCESS_DB", -TARGET_DB - 1.0)
+    with pytest.raises(TuningError, match=f"after {VERIFY_ATTEMPTS} attempts"):
+        tune(PLANTS / "montech-belt.toml", tmp_path)
+    live = json.loads((tmp_path / "report" / "report.json").read_text())
+    assert live["result"]["filters"]
+    attempts = [m for m in live["messages"] if m.startswith("verification ")]
+    assert len(attempts) == VERIFY_ATTEMPTS
+    # every filter write happens at the measuring gain with the integral off (as G was measured)
+    kp_measure = next(v for n, v in writes if n == "velocity_loop.Kp")
+    filter_writes = [k for k, (n, _) in enumerate(writes) if n.startswith("filter1.")]
+    designs = [k for k, (n, v) in enumerate(writes) if n == "velocity_loop.Kp" and v != kp_measure]
+    assert len(designs) >= VERIFY_ATTEMPTS
+    for k in filter_writes:
+        kp = [v for n, v in writes[:k] if n == "velocity_loop.Kp"][-1]
+        tn = [v for n, v in writes[:k] if n == "velocity_loop.Tn"][-1]
+        assert kp == kp_measure and tn == 0.0, (k, kp, tn)

@@ -155,7 +155,8 @@ def assess_batch(
     c, v, n = max(pi.shape[0], F.shape[0]), G.shape[0], f_hz.size
     k = np.broadcast_to(np.asarray(integrators), (c,))
     trusted = None if trusted is None else np.asarray(trusted, dtype=bool)
-    G_trusted = G if trusted is None else G[:, trusted]
+    if trusted is not None and trusted.all():
+        trusted = None  # the same bins: no gather
     chunk = _chunk_rows(n, v)
     parts = []
     for lo in range(0, c, chunk):
@@ -163,7 +164,7 @@ def assess_batch(
         pi_part = pi if pi.shape[0] == 1 else pi[rows]
         F_part = F if F.shape[0] == 1 else F[rows]
         controller = np.broadcast_to(pi_part * F_part, (rows.stop - rows.start, n))
-        parts.append(_assess_chunk(f_hz, controller, F_part, G, G_trusted, k[rows], trusted))
+        parts.append(_assess_chunk(f_hz, controller, F_part, G, k[rows], trusted))
     fields = [np.concatenate(column) for column in zip(*parts, strict=True)]
     return LoopAssessment(*fields)
 
@@ -173,7 +174,6 @@ def _assess_chunk(
     controller: np.ndarray,
     F: np.ndarray,
     G: np.ndarray,
-    G_trusted: np.ndarray,
     integrators: np.ndarray,
     trusted: np.ndarray | None,
 ) -> tuple[np.ndarray, ...]:
@@ -181,7 +181,7 @@ def _assess_chunk(
     L = controller[:, None, :] * G[None, :, :]
     count = count_unstable_poles(L, integrators[:, None])
     stable = count.stable
-    L_trusted = L if trusted is None else controller[:, None, trusted] * G_trusted[None]
+    L_trusted = L if trusted is None else L[..., trusted]
     peaking = np.where(stable, _peak_db(L_trusted), math.inf)
     nominal = L[:, 0, :]
     with np.errstate(invalid="ignore"):  # the NaN rows of invalid filters read as no crossing

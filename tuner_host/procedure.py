@@ -24,7 +24,7 @@ from .frf import LoopMeasurement, estimate_loop, regenerate_excitation
 from .mechanics import MechanicsFit, fit_mechanics
 from .metrics import LoopMetrics, step_metrics
 from .pi_design import PIDesign, predict
-from .report_json import Coherence, Regime, RegimeCheck, StepRecord, Strategy
+from .report_json import Coherence, MotionCheck, Regime, RegimeCheck, StepRecord, Strategy
 from .robustness import PlantVariant, assess, plant_variants
 from .rule import VARIANT_FACTORS
 from .stability import nyquist
@@ -113,11 +113,19 @@ def lost_too_much(capture: Capture, max_lost_share: float) -> bool:
     return capture.lost > max_lost_share * capture.expected
 
 
-def estimate(capture: Capture) -> LoopMeasurement:
-    """L, T and coherence of a capture at the PRBS's excited bins."""
+def estimate(capture: Capture, skip_periods: int = 1) -> LoopMeasurement:
+    """L, T and coherence of a capture at the PRBS's excited bins, its first `skip_periods` periods
+    left out (transient)."""
     bins = excited_bins(capture.spec)
     return estimate_loop(
-        capture.tick, capture.e, capture.v, capture.excitation, capture.period_ticks, bins, capture.start_tick
+        capture.tick,
+        capture.e,
+        capture.v,
+        capture.excitation,
+        capture.period_ticks,
+        bins,
+        capture.start_tick,
+        skip_periods,
     )
 
 
@@ -271,17 +279,50 @@ def plan_tuning(
 
 
 MAX_PRBS_BITS = 14  # 0.24 Hz resolution, 4 s periods
+RANGING_BITS_LESS = 2  # the ranging's PRBS is this many bits shorter than the measurement's
+RANGING_COHERENCE = 0.98  # the ranging ends at this median coherence (10..1000 Hz): good data
+
+
+def bits_for(lowest_hz: float | None, bits: int) -> int:
+    """PRBS bits (at least `bits`) whose frequency resolution is about a tenth of `lowest_hz`."""
+    needed = bits
+    while (
+        lowest_hz is not None and needed < MAX_PRBS_BITS and 1 / (((1 << needed) - 1) * TS_V) > lowest_hz / 10
+    ):
+        needed += 1
+    return needed
 
 
 def resolution_bits(plan: TuningPlan, bits: int) -> int:
     """PRBS bits whose frequency resolution is about a tenth of the lowest resonance found (or `bits`)."""
-    if plan.lowest_resonance_hz is None:
-        return bits
-    wanted_hz = plan.lowest_resonance_hz / 10
-    needed = bits
-    while needed < MAX_PRBS_BITS and 1 / (((1 << needed) - 1) * TS_V) > wanted_hz:
-        needed += 1
-    return needed
+    return bits_for(plan.lowest_resonance_hz, bits)
+
+
+def ranging_resolution(
+    ranging: LoopMeasurement, kp_measure: float, motor: MotorData, bits: int, nonlinear: bool = False
+) -> tuple[int, str]:
+    """The PRBS bits for the open-loop measurement, from the ranging's last (coarse) measurement, and
+    why: the chain fitted to it (``mechanics``) and the resolution for its lowest anti-resonance
+    (``bits_for``); where no chain fits the coarse grid, a mode lies below its first bins, and one bit
+    more halves the bin spacing, unless the ranging is `nonlinear` (the regime check found friction or
+    backlash at work: that is why no chain fits) or its median coherence is below
+    ``RANGING_COHERENCE`` (noise, lost frames: a longer PRBS with fewer periods would not help)."""
+    f = ranging.freq_hz
+    G = ranging.L / kp_measure
+    G_variance = None if ranging.L_variance is None else ranging.L_variance / kp_measure**2
+    mechanics, _ = _mechanics(f, G, motor, ranging.coherence, G_variance)
+    if mechanics is None and nonlinear:
+        return bits, "no chain fits the ranging at standstill (friction or backlash): resolution kept"
+    band = (f >= COHERENCE_BAND_HZ[0]) & (f <= COHERENCE_BAND_HZ[1])
+    if mechanics is None and not np.median(ranging.coherence[band]) >= RANGING_COHERENCE:
+        return bits, "no chain fits the ranging, whose coherence is low: resolution kept"
+    if mechanics is None:
+        needed = min(bits + 1, MAX_PRBS_BITS)
+        return needed, f"no chain fits the ranging's {f[0]:.1f} Hz grid (a mode below its first bins?)"
+    lowest = min((p["anti_resonance_hz"].value for p in mechanics.pairs()), default=None)
+    if lowest is None:
+        return bits, "the ranging shows a rigid chain"
+    return bits_for(lowest, bits), f"the ranging shows an anti-resonance near {lowest:.1f} Hz"
 
 
 def looks_stable(f_hz: np.ndarray, L: np.ndarray, metrics: LoopMetrics, integrators: int) -> bool:
@@ -452,6 +493,58 @@ def regime_pair(standstill: list[tuple[float, LoopMeasurement]]) -> tuple[int, i
     return None
 
 
+MOTION_HALVINGS = 4
+"""In motion, the amplitude is halved at most this many times to keep the coupling preloaded."""
+MOTION_SETTLE_S = 0.35
+"""s: a measurement in motion starts with a velocity step that rings in the lightly damped modes (and
+sweeps the backlash); this long is left out of the amplitude check (the open loop's first period, a
+transient dropped anyway, is longer)."""
+
+
+def settle_periods(capture_period_ticks: int) -> int:
+    """Whole PRBS periods that cover ``MOTION_SETTLE_S``."""
+    return math.ceil(MOTION_SETTLE_S / (capture_period_ticks * TS_V))
+
+
+def linear_amplitude(capture: Capture, kp: float) -> MotionCheck:
+    """The amplitude, rad/s, at which a loop measured in motion stays linear, from a short P-only
+    measurement in motion at the capture's amplitude (`kp`: the measuring gain, A/(rad/s)).
+
+    In motion the friction on the load side preloads the coupling and the gear flanks stay in contact
+    while the excitation's torque stays below that preload; the capture's mean current (Kp times the
+    mean velocity error, after ``MOTION_SETTLE_S``) is the friction of the whole chain and its peak
+    the excitation's. The amplitude is halved (at most ``MOTION_HALVINGS`` times) until the peak
+    scaled with it is at most the friction current."""
+    steady = capture.tick >= capture.start_tick + settle_periods(capture.period_ticks) * capture.period_ticks
+    e = capture.e[steady]
+    if e.size == 0:
+        raise ValueError("the measurement in motion ended before its settling time")
+    friction_a = kp * abs(float(np.mean(e)))
+    peak_a = kp * float(np.max(np.abs(e - np.mean(e))))
+    amplitude = capture.spec.amplitude
+    halvings = 0
+    while halvings < MOTION_HALVINGS and peak_a / 2**halvings > friction_a:
+        halvings += 1
+    chosen = float(np.float32(amplitude / 2**halvings))
+    text = (
+        f"in motion at {amplitude:g} rad/s: friction current {friction_a:.3f} A, excitation current "
+        f"peak {peak_a:.3f} A: "
+        + (
+            "the excitation stays below the friction preload"
+            if halvings == 0
+            else f"amplitude {chosen:g} rad/s keeps the excitation below the friction preload"
+            + ("" if peak_a / 2**halvings <= friction_a else f" as nearly as {MOTION_HALVINGS} halvings go")
+        )
+    )
+    return {
+        "amplitude": amplitude,
+        "friction_current": friction_a,
+        "current_peak": peak_a,
+        "chosen_amplitude": chosen,
+        "text": text,
+    }
+
+
 def velocity_sign_kept(capture: Capture, velocity_offset: float) -> float:
     """The smallest velocity in the offset's direction over the capture's analysed periods (the first
     one is the transient), rad/s: > 0 when friction kept its sign throughout."""
@@ -459,22 +552,32 @@ def velocity_sign_kept(capture: Capture, velocity_offset: float) -> float:
     return float(np.min(np.sign(velocity_offset) * capture.v[steady]))
 
 
-def regime_section(check: RegimeCheck | None, velocity_offset: float, velocity_min: float | None) -> Regime:
+def regime_section(
+    check: RegimeCheck | None,
+    velocity_offset: float,
+    velocity_min: float | None,
+    amplitude: float,
+    motion: MotionCheck | None = None,
+) -> Regime:
     """report.json's ``regime``: what was compared, the decision, the offset the loop was measured,
     designed and verified at (``velocity_min``: the smallest velocity in its direction during the
-    open-loop measurement, ``velocity_sign_kept``)."""
+    open-loop measurement, ``velocity_sign_kept``), the open-loop measurement's `amplitude` and, in
+    motion, the check that chose it (``linear_amplitude``)."""
     regime: Regime = {
         "check": check,
         "depends_on_regime": None if check is None else check.get("depends"),
         "regime": "moving" if velocity_offset else "standstill",
         "velocity_offset": velocity_offset,
         "velocity_min": velocity_min,
+        "amplitude": amplitude,
+        "motion": motion,
     }
     if velocity_offset:
         text = (
             f"regime: measured, designed and verified in motion at {velocity_offset:g} rad/s "
             f"(lowest velocity while measuring {velocity_min:.1f} rad/s)"
         )
+        text += f", at an amplitude of {amplitude:g} rad/s"
     else:
         text = "regime: measured, designed and verified at standstill"
     if check is None or check.get("depends") is None:

@@ -54,13 +54,16 @@ from .fit import MotorData
 from .pi_design import PIDesign
 from .procedure import (
     MEASUREMENT_RETRIES,
+    RANGING_BITS_LESS,
     STEP_SETTLE_S,
     Capture,
     capture_from_frames,
     coherence_summary,
     estimate,
+    linear_amplitude,
     lost_too_much,
     plan_tuning,
+    ranging_resolution,
     regime_check,
     regime_pair,
     regime_section,
@@ -884,6 +887,10 @@ def _identity(reads: dict) -> dict:
     }
 
 
+def _bits(settings: dict) -> int:
+    return int(settings["excitation.prbs_bits"])
+
+
 def _filters_off(settings: dict) -> bool:
     return all(settings.get(f"filter{slot}.type", "off") == "off" for slot in range(1, 5))
 
@@ -1043,11 +1050,40 @@ def _replay(session: SessionLog, prbs: list[Measurement], peaking_db, max_lost_s
         (a1, m1), (a2, m2) = standstill[pair[0]], standstill[pair[1]]
         check = regime_check(m1, a1, m2, a2, 2 * np.pi / motor.encoder_counts / TS_V)
         messages.append(check["text"])
+    # the live session's choices after the ranging: the PRBS length (from the ranging's last, the first
+    # short measurement at the largest amplitude) and, in motion, the amplitude (its motion check)
+    short = [
+        used[k]
+        for k in open_loop[:-1]
+        if int(used[k].measurement.settings["excitation.prbs_bits"]) == ranging_bits
+    ]
+    if short:
+        largest = max(e.capture.spec.amplitude for e in short)
+        ranging = next(e.capture for e in short if e.capture.spec.amplitude == largest)
+        default_bits = ranging_bits + RANGING_BITS_LESS
+        nonlinear = check is not None and bool(check.get("depends"))
+        needed, why = ranging_resolution(
+            estimate(ranging), session.kp_measure, motor, default_bits, nonlinear
+        )
+        if needed > default_bits:
+            messages.append(f"resolution: {why}: measured with {_bits(m_open.settings)}-bit PRBS")
+    velocity_offset = float(m_open.settings.get("excitation.velocity_offset", 0.0))
+    motion = None
+    if check is not None and check.get("depends") and velocity_offset:
+        in_motion = [
+            e for e in short if float(e.measurement.settings.get("excitation.velocity_offset", 0.0)) != 0.0
+        ]
+        if in_motion:
+            motion = linear_amplitude(in_motion[-1].capture, session.kp_measure)
+            messages.append(motion["text"])
     measurement = estimate(c_open)
     plan = plan_tuning(measurement, session.kp_measure, motor, peaking_db, session.backup, strategy)
-    velocity_offset = float(m_open.settings.get("excitation.velocity_offset", 0.0))
     regime = regime_section(
-        check, velocity_offset, velocity_sign_kept(c_open, velocity_offset) if velocity_offset else None
+        check,
+        velocity_offset,
+        velocity_sign_kept(c_open, velocity_offset) if velocity_offset else None,
+        c_open.spec.amplitude,
+        motion,
     )
     messages.append(regime["text"])
     report = build_report_skeleton(

@@ -223,6 +223,17 @@ class RegimeCheck(TypedDict, total=False):
     text: str
 
 
+class MotionCheck(TypedDict):
+    """The amplitude chosen in motion (``procedure.linear_amplitude``): currents in A, amplitudes in
+    rad/s."""
+
+    amplitude: float
+    friction_current: float
+    current_peak: float
+    chosen_amplitude: float
+    text: str
+
+
 class Regime(TypedDict, total=False):
     """Where the loop was measured, designed and verified (``procedure.regime_section``)."""
 
@@ -231,6 +242,8 @@ class Regime(TypedDict, total=False):
     regime: str
     velocity_offset: float
     velocity_min: float | None
+    amplitude: float
+    motion: MotionCheck | None
     text: str
 
 

@@ -61,23 +61,29 @@ from .frf import LoopMeasurement
 from .pi_design import PIDesign, predict
 from .procedure import (
     MEASUREMENT_RETRIES,
+    RANGING_BITS_LESS,
+    RANGING_COHERENCE,
     STEP_SETTLE_S,
     Capture,
     TuningPlan,
     capture_from_frames,
     coherence_summary,
     estimate,
+    linear_amplitude,
     looks_stable,
     lost_too_much,
     plan_tuning,
+    ranging_resolution,
     regime_check,
     regime_pair,
     regime_section,
     resolution_bits,
+    settle_periods,
     step_from_frames,
     velocity_sign_kept,
 )
 from .report_json import (
+    MotionCheck,
     RegimeCheck,
     Report,
     build_measure_report,
@@ -99,7 +105,6 @@ START_AMPLITUDE_QUANTA = 20  # first ranging amplitude, in quanta of the velocit
 STREAM_STALL_S = 10.0  # no stream frame for this long during a measurement: the link is dead
 MIN_AMPLITUDE_QUANTA = 400  # the measurement amplitude floor, in quanta of the velocity estimate
 STANDSTILL_RAD_S = 50 * VELOCITY_UNIT_RAD_S  # after the step the motor is at rest below this (1.2 rad/s)
-RANGING_BITS_LESS = 2  # the ranging's PRBS is this many bits shorter than the measurement's
 DEFAULT_TRAVEL_LIMIT_RAD = 500.0  # 80 motor revolutions: what measuring in motion may take by default
 
 
@@ -175,6 +180,7 @@ class SessionState:
     messages: list[str] = field(default_factory=list)
     captures: dict[str, Capture] = field(default_factory=dict)
     regime_check: RegimeCheck | None = None
+    motion: MotionCheck | None = None  # the amplitude chosen in motion
     velocity_min: float | None = None  # in motion: the smallest velocity in the offset's direction
 
 
@@ -277,6 +283,9 @@ class TuningSession:
         self._committed = False
         self._saved = False
         self._motor: MotorData | None = None  # the drive's motor data, read once at connect
+        self._kp_measure = math.inf  # the measuring gain, A/(rad/s), once set
+        self._periods = self.options.periods  # of the open loop and verification (fewer at more bits)
+        self._written: PIDesign | None = None  # the design last written whole (None: the measuring loop)
         # the velocity offset the measurements run at (the option, or the regime check's choice)
         self._offset = self.options.velocity_offset or 0.0
         self._travel_rad = 0.0  # motor travel of the measurements in motion so far
@@ -381,6 +390,7 @@ class TuningSession:
         c.disable()
         c.set_many({"velocity_loop.Tn": 0.0, "velocity_loop.Kp": kp_meas})
         kp_meas = float(c.get("velocity_loop.Kp"))  # the drive's REAL32 value: G = L / Kp exactly
+        self._kp_measure = kp_meas
         for slot in range(1, N_FILTER_SLOTS + 1):
             c.set(f"filter{slot}.type", "off")
         c.enable()
@@ -410,7 +420,7 @@ class TuningSession:
                 f"{needed}-bit PRBS ({1 / (TS_V * ((1 << needed) - 1)):.2f} Hz resolution)"
             )
             bits = needed
-            capture = self._capture("open_loop", amplitude, bits, periods=o.periods)
+            capture = self._capture("open_loop", amplitude, bits, periods=self._periods)
             measurement = estimate(capture)
             plan = plan_now()
         self.state.messages.append(coherence_summary(measurement, self._offset)["text"])
@@ -419,7 +429,9 @@ class TuningSession:
         self.progress("PI design", 1.0)
         result = plan.result
         report = self._report_skeleton(identity, motor, measurement, kp_meas, amplitude, bits, plan)
-        report["regime"] = regime_section(self.state.regime_check, self._offset, self.state.velocity_min)
+        report["regime"] = regime_section(
+            self.state.regime_check, self._offset, self.state.velocity_min, amplitude, self.state.motion
+        )
         self.state.messages.append(report["regime"]["text"])
         self._report = report
         if o.dry_run:
@@ -628,8 +640,8 @@ class TuningSession:
                 f"ranging: amplitude {amplitude:g} rad/s, median coherence {coherence:.3f}, "
                 f"current peak {current_peak:.2f} A, velocity peak {velocity_peak:.1f} rad/s"
             )
-            good = coherence >= 0.98 and amplitude >= floor
-            grow = 4.0 if coherence >= 0.98 else 2.0
+            good = coherence >= RANGING_COHERENCE and amplitude >= floor
+            grow = 4.0 if coherence >= RANGING_COHERENCE else 2.0
             headroom = min(
                 o.current_share * i_limit / max(current_peak, 1e-9),
                 0.5 * v_limit / max(velocity_peak + abs(self._offset), 1e-9),
@@ -637,9 +649,19 @@ class TuningSession:
             if good or headroom < 1.25:
                 break
             amplitude = quantise_amplitude(amplitude * min(grow, headroom / 1.2))
-        self._find_regime(standstill, amplitude, ranging_bits, quantum, bits, v_limit)
+        amplitude = self._find_regime(standstill, amplitude, ranging_bits, quantum, bits, v_limit)
+        nonlinear = self.state.regime_check is not None and bool(self.state.regime_check.get("depends"))
+        needed, why = ranging_resolution(estimate(self.state.captures["ranging"]), kp, motor, bits, nonlinear)
+        if needed > bits:
+            # the same measuring time: fewer periods of the longer PRBS
+            self._periods = max(2, math.ceil(o.periods / 2 ** (needed - bits)))
+            self.state.messages.append(
+                f"resolution: {why}: measuring with {needed}-bit PRBS "
+                f"({1 / (TS_V * ((1 << needed) - 1)):.2f} Hz bins), {self._periods} periods"
+            )
+            bits = needed
         self.progress("measure", 0.8)
-        capture = self._capture("open_loop", amplitude, bits, periods=o.periods)
+        capture = self._capture("open_loop", amplitude, bits, periods=self._periods)
         if self._offset:
             self.state.velocity_min = velocity_sign_kept(capture, self._offset)
             if self.state.velocity_min <= 0 and o.velocity_offset is None:
@@ -648,8 +670,8 @@ class TuningSession:
                     f"at {self._offset:g} rad/s the velocity fell to {self.state.velocity_min:.1f} rad/s "
                     "(friction changed sign): measuring again at twice the offset"
                 )
-                self._set_offset(2 * self._offset, amplitude, bits, v_limit)
-                capture = self._capture("open_loop", amplitude, bits, periods=o.periods)
+                self._set_offset(2 * self._offset, amplitude, bits, v_limit, ranging_bits=None)
+                capture = self._capture("open_loop", amplitude, bits, periods=self._periods)
                 self.state.velocity_min = velocity_sign_kept(capture, self._offset)
                 if self.state.velocity_min <= 0:
                     raise TuningError(
@@ -669,11 +691,13 @@ class TuningSession:
         quantum: float,
         bits: int,
         v_limit: float,
-    ) -> None:
+    ) -> float:
         """Compare two standstill measurements at different amplitudes (the ranging's last two, or one
         more short one at half the amplitude); where the response depends on the amplitude, measure
-        from here on in motion at a velocity offset of the excitation's amplitude. A given velocity
-        offset is used as it is (the comparison is reported if the ranging holds one)."""
+        from here on in motion at a velocity offset of the excitation's amplitude, at the amplitude
+        where the loop in motion is linear (``_linear_amplitude``). A given velocity offset is used as
+        it is (the comparison is reported if the ranging holds one). Returns the amplitude to measure
+        the open loop at."""
         o = self.options
         pair = regime_pair(standstill)
         if pair is None and o.velocity_offset is None and standstill:
@@ -686,17 +710,36 @@ class TuningSession:
                 standstill.append((half, estimate(capture)))
                 pair = regime_pair(standstill)
         if pair is None:
-            return
+            return amplitude
         (a1, m1), (a2, m2) = standstill[pair[0]], standstill[pair[1]]
         check = self.state.regime_check = regime_check(m1, a1, m2, a2, quantum)
         self.state.messages.append(check["text"])
         if o.velocity_offset is None and check["depends"]:
-            self._set_offset(amplitude, amplitude, bits, v_limit)
+            self._set_offset(amplitude, amplitude, bits, v_limit, ranging_bits)
+            return self._linear_amplitude(amplitude, ranging_bits)
+        return amplitude
 
-    def _set_offset(self, offset: float, amplitude: float, bits: int, v_limit: float) -> None:
+    def _linear_amplitude(self, amplitude: float, ranging_bits: int) -> float:
+        """In motion, a short P-only measurement at `amplitude` (settled first) and the amplitude at
+        which the coupling stays preloaded (``procedure.linear_amplitude``)."""
+        n = (1 << ranging_bits) - 1
+        settle = settle_periods(n)
+        try:
+            capture = self._capture("motion_check", amplitude, ranging_bits, periods=settle)
+        except _ExcitationEnded as ended:
+            self.state.messages.append(f"in motion: the excitation ended ({ended.reason})")
+            return amplitude
+        kp = float(self.client.get("velocity_loop.Kp"))
+        motion = self.state.motion = linear_amplitude(capture, kp)
+        self.state.messages.append(motion["text"])
+        return quantise_amplitude(motion["chosen_amplitude"])
+
+    def _set_offset(
+        self, offset: float, amplitude: float, bits: int, v_limit: float, ranging_bits: int | None
+    ) -> None:
         """Measure, design and verify at `offset` rad/s from here on: refused beyond the velocity limit,
-        or when the open-loop measurement, a verification and the step at it need more travel than
-        ``travel_limit_rad`` allows."""
+        or when the amplitude search at it (with `ranging_bits`; None: none), the open-loop measurement,
+        a verification and the step need more travel than ``travel_limit_rad`` allows."""
         o = self.options
         offset = float(np.float32(offset))
         if abs(offset) + amplitude > v_limit:
@@ -705,6 +748,9 @@ class TuningSession:
                 f"excitation {amplitude:g} rad/s), above limits.velocity {v_limit:g} rad/s"
             )
         ticks = 2 * (o.periods + 1) * ((1 << bits) - 1) + 2 * round(STEP_SETTLE_S / TS_V)
+        if ranging_bits is not None:
+            n = (1 << ranging_bits) - 1
+            ticks += (settle_periods(n) + 1) * n
         needed = self._travel_rad + abs(offset) * ticks * TS_V
         if needed > o.travel_limit_rad:
             raise TuningError(
@@ -729,17 +775,26 @@ class TuningSession:
 
     # ------------------------------------------------------------------ writing and verification
     def _write_result(self, plan: TuningPlan, result: PIDesign) -> None:
-        """Filters first (at the small measuring Kp), then Kp, then Tn; each intermediate state is
-        predicted on the measured G and must be stable, else the write is refused."""
-        c = self.client
-        kp_now = float(c.get("velocity_loop.Kp"))
+        """Filters first (at the small measuring Kp, integral off), then Kp, then Tn; each intermediate
+        state is predicted on the measured G and must be stable, else the write is refused. A design
+        written over an earlier one (a back-off) first takes the gain down to the measuring Kp and the
+        integral off, as the open loop was measured."""
+        before = self._written
         steps: list[tuple[str, dict, float, float, tuple]] = []
-        installed: list[FilterSpec] = []
+        old_slots = [FilterSpec()] * N_FILTER_SLOTS
+        if before is not None:
+            old_slots = [*before.filters, *[FilterSpec()] * (N_FILTER_SLOTS - len(before.filters))]
+            # the integral off first: a lower gain under the same integral can lose its phase margin
+            steps.append(("Tn", {"velocity_loop.Tn": 0.0}, before.Kp, 0.0, before.filters))
+            steps.append(
+                ("Kp", {"velocity_loop.Kp": self._kp_measure}, self._kp_measure, 0.0, before.filters)
+            )
+        new_slots = [*result.filters, *[FilterSpec()] * (N_FILTER_SLOTS - len(result.filters))]
         for slot in range(1, N_FILTER_SLOTS + 1):
-            spec = result.filters[slot - 1] if slot <= len(result.filters) else FilterSpec()
-            if spec.type != "off":
-                installed.append(spec)
-            steps.append((f"filter{slot}", _filter_params(slot, spec), kp_now, 0.0, tuple(installed)))
+            state = tuple(f for f in (*new_slots[:slot], *old_slots[slot:]) if f.type != "off")
+            steps.append(
+                (f"filter{slot}", _filter_params(slot, new_slots[slot - 1]), self._kp_measure, 0.0, state)
+            )
         steps.append(("Kp", {"velocity_loop.Kp": result.Kp}, result.Kp, 0.0, result.filters))
         steps.append(("Tn", {"velocity_loop.Tn": result.Tn}, result.Kp, result.Tn, result.filters))
         for name, _, kp, tn, filters in steps:
@@ -748,7 +803,8 @@ class TuningSession:
                 raise TuningError(f"writing {name} would pass through a loop predicted unstable: {metrics}")
         for i, (_, values, *_) in enumerate(steps):
             self.progress("write", i / len(steps))
-            c.set_many(values)
+            self.client.set_many(values)
+        self._written = result
         self.progress("write", 1.0)
 
     def _verify(self, design: PIDesign, amplitude: float, bits: int) -> tuple[LoopMeasurement, dict]:
@@ -756,10 +812,17 @@ class TuningSession:
         measurement's `amplitude`) and a small velocity step."""
         self.progress("verify", 0.0)
         i_limit = float(self.client.get("limits.current"))
-        amplitude_v = verification_amplitude(
-            design, amplitude, self.options.current_share, i_limit, self._motor
+        motion = self.state.motion
+        # where the open loop needed a smaller amplitude to keep the coupling preloaded, so does this
+        preload = (
+            motion["friction_current"]
+            if motion is not None and motion["chosen_amplitude"] < motion["amplitude"]
+            else None
         )
-        capture = self._capture("verify", amplitude_v, bits, periods=self.options.periods)
+        amplitude_v = verification_amplitude(
+            design, amplitude, self.options.current_share, i_limit, self._motor, preload
+        )
+        capture = self._capture("verify", amplitude_v, bits, periods=self._periods)
         measurement = estimate(capture)
         self.progress("verify", 0.7)
         step = self._step()

@@ -100,18 +100,14 @@ def count_unstable_poles(L: np.ndarray, integrators: np.ndarray | int) -> Nyquis
         # arg L nearest the asymptote), then along the ray to 1 + L(f_min).
         phi = np.angle(L[..., 0])
         phi = phi + 2 * math.pi * np.round((asymptote - phi) / (2 * math.pi))
-        arg = np.arctan2(L.imag, 1.0 + L.real)  # arg(1 + L)
-        start = phi + _wrap(arg[..., 0] - phi)
-        # across the bins: the unwrapped change of arg(1 + L) (np.unwrap's rule: a step of more than
-        # half a turn is a wrap of the principal value)
-        step = np.diff(arg, axis=-1)
-        wraps = np.count_nonzero(step > math.pi, axis=-1) - np.count_nonzero(step < -math.pi, axis=-1)
-        across = arg[..., -1] - arg[..., 0] - 2 * math.pi * wraps
-        change = start + across - asymptote
+        ends = L[..., [0, -1]]
+        first, last = np.moveaxis(np.arctan2(ends.imag, 1.0 + ends.real), -1, 0)  # arg(1 + L)
+        start = phi + _wrap(first - phi)
+        change = start + last - first + 2 * math.pi * _cut_crossings(L) - asymptote
         winding = (2 * change - k * math.pi) / (2 * math.pi)  # counter-clockwise turns of the contour
     fault = np.select(
         [
-            ~np.isfinite(L).all(axis=-1),
+            ~_finite(L),
             ~(np.abs(L[..., -1]) < _TOP_GAIN),
             ~(np.abs(phi - asymptote) < math.pi / 2),
         ],
@@ -170,6 +166,37 @@ def nyquist(f_hz: np.ndarray, L: np.ndarray, integrators: int) -> NyquistResult:
             f"within 90 deg of the integrators' {math.degrees(-integrators * math.pi / 2):.0f} deg",
         )
     return NyquistResult(int(count.unstable_poles), True)
+
+
+def _cut_crossings(L: np.ndarray) -> np.ndarray:
+    """Net counter-clockwise crossings of the negative real axis by 1 + L from bin to bin, per loop
+    (the last axis the bins): minus the 2 pi jumps of their principal argument (``arctan2``,
+    in [-pi, pi]) that np.unwrap's rule (a step of more than half a turn is a wrap) takes out.
+
+    Under that rule a step wraps exactly when its two points lie on opposite sides of the branch cut
+    (by the sign bit of Im L, as arctan2 reads it: +0 above, -0 below) and the segment between them meets
+    the real axis left of 0. Only the few steps where the sign of Im L changes are looked at: no arctan2
+    over all bins.
+    """
+    n = L.shape[-1]
+    flat = L.reshape(-1, n)
+    below = np.signbit(flat.imag)
+    loop, i = np.nonzero(below[:, 1:] != below[:, :-1])
+    z0, z1 = flat[loop, i], flat[loop, i + 1]
+    x0, y0, x1, y1 = 1.0 + z0.real, z0.imag, 1.0 + z1.real, z1.imag
+    upward = below[loop, i]  # from below the cut to above it (arg jumps from -pi to +pi)
+    # with x0 and x1 of opposite signs the segment meets the axis at (x0 y1 - y0 x1) / (y1 - y0)
+    left = np.where((x0 < 0) == (x1 < 0), x0 < 0, (x0 * y1 - y0 * x1 < 0) == upward)
+    counts = np.bincount(loop[left], np.where(upward[left], -1.0, 1.0), minlength=flat.shape[0])
+    return counts.reshape(L.shape[:-1])
+
+
+def _finite(L: np.ndarray) -> np.ndarray:
+    """Every bin of each loop finite: max - min of the real and imaginary parts is NaN or inf where one
+    is not (two reductions instead of a boolean array over all bins)."""
+    parts = np.ascontiguousarray(L).view(float)
+    with np.errstate(invalid="ignore"):  # inf - inf
+        return np.isfinite(parts.max(axis=-1) - parts.min(axis=-1))
 
 
 def _wrap(angle: np.ndarray) -> np.ndarray:

@@ -25,6 +25,7 @@ from dataclasses import dataclass
 from typing import TYPE_CHECKING
 
 import numpy as np
+from scipy.stats import norm
 
 from drive_emulator.contract.model import filter_chain_response
 from drive_emulator.contract.timing import TS_V
@@ -43,6 +44,7 @@ if TYPE_CHECKING:
 VERIFY_ATTEMPTS = 3  # verifications (each after a back-off) before the session rolls back
 INERTIA_ATTEMPTS = 6  # the inertia baseline steps its stiffness down like a vendor's tuner
 MAX_PEAKING_EXCESS_DB = 0.5  # verified peaking above the target by more than this: back off
+CONFIDENCE_PERCENT = 95.0  # the verified peaking is at least what it reads with this certainty
 BACK_OFF_DB = 1.0  # Kp step of a back-off (the inertia strategy steps its stiffness by inertia.STEP_DB)
 
 AMPLITUDE_QUANTUM = 1.0 / 64.0
@@ -72,17 +74,23 @@ def verification_slew_bound(motor: MotorData, result: PIDesign) -> float:
 
 
 def verification_amplitude(
-    design: PIDesign, amplitude: float, current_share: float, current_limit: float, motor: MotorData
+    design: PIDesign,
+    amplitude: float,
+    current_share: float,
+    current_limit: float,
+    motor: MotorData,
+    preload_current: float | None = None,
 ) -> float:
     """The PRBS amplitude (rad/s) that verifies `design`: the open-loop measurement's `amplitude`,
     unless the design's higher gain would draw more than `current_share` of `current_limit` (A) from
-    it, or its current steps would run the current loop into its voltage clamp."""
+    it, or more than the friction current that keeps the coupling preloaded in motion
+    (`preload_current`, A; ``procedure.linear_amplitude``), or its current steps would run the current
+    loop into its voltage clamp."""
+    peak_a = current_share * current_limit
+    if preload_current is not None:
+        peak_a = min(peak_a, preload_current)
     return quantise_amplitude(
-        min(
-            amplitude,
-            current_share * current_limit / (2 * design.Kp),
-            verification_slew_bound(motor, design),
-        )
+        min(amplitude, peak_a / (2 * design.Kp), verification_slew_bound(motor, design))
     )
 
 
@@ -95,13 +103,34 @@ class Verdict:
     message: str
 
 
+def certain_peaking_db(measurement: LoopMeasurement) -> float:
+    """The largest |T| that the measurement shows with ``CONFIDENCE_PERCENT`` certainty over all its
+    bins at once, dB: per bin |T| divided by 1 + z sigma, sigma the relative standard deviation of T
+    from the period-to-period scatter (dT / T = dL / (L (1 + L))) and z the one-sided normal quantile
+    shared among the bins (Bonferroni: the largest of hundreds of noisy bins is not a peak); the plain
+    peaking where the measurement has no scatter."""
+    L = measurement.L
+    T = np.abs(L / (1 + L))
+    if measurement.L_variance is None:
+        return float(20 * np.log10(np.max(T)))
+    z = float(norm.isf((1 - CONFIDENCE_PERCENT / 100) / L.size))
+    with np.errstate(divide="ignore", invalid="ignore"):
+        sigma = np.sqrt(measurement.L_variance) / (np.abs(L) * np.abs(1 + L))
+    return float(20 * np.log10(np.max(T / (1 + z * np.nan_to_num(sigma, nan=0.0)))))
+
+
 def judge_verification(measurement: LoopMeasurement, peaking_db: float, integrators: int) -> Verdict:
-    """The measured loop keeps the target (within ``MAX_PEAKING_EXCESS_DB``) and is stable
-    (`integrators`: 2 with the PI's integral on, else 1)?"""
+    """The measured loop keeps the target (within ``MAX_PEAKING_EXCESS_DB``, where the measurement is
+    certain: ``certain_peaking_db``) and is stable (`integrators`: 2 with the PI's integral on, else
+    1)?"""
     metrics = loop_metrics(measurement.freq_hz, measurement.L)
     stable = looks_stable(measurement.freq_hz, measurement.L, metrics, integrators)
-    accepted = stable and metrics.peaking_db - peaking_db <= MAX_PEAKING_EXCESS_DB
-    message = f"peaking {metrics.peaking_db:.2f} dB" + ("" if stable else " and the loop looks unstable")
+    certain = certain_peaking_db(measurement)
+    accepted = stable and certain - peaking_db <= MAX_PEAKING_EXCESS_DB
+    message = f"peaking {metrics.peaking_db:.2f} dB"
+    if certain < metrics.peaking_db - 0.05:
+        message += f" (at least {certain:.2f} dB with {CONFIDENCE_PERCENT:g} % certainty over all bins)"
+    message += "" if stable else " and the loop looks unstable"
     return Verdict(accepted, metrics, message)
 
 
