@@ -113,19 +113,11 @@ def lost_too_much(capture: Capture, max_lost_share: float) -> bool:
     return capture.lost > max_lost_share * capture.expected
 
 
-def estimate(capture: Capture, skip_periods: int = 1) -> LoopMeasurement:
-    """L, T and coherence of a capture at the PRBS's excited bins, its first `skip_periods` periods
-    left out (transient)."""
+def estimate(capture: Capture) -> LoopMeasurement:
+    """L, T and coherence of a capture at the PRBS's excited bins."""
     bins = excited_bins(capture.spec)
     return estimate_loop(
-        capture.tick,
-        capture.e,
-        capture.v,
-        capture.excitation,
-        capture.period_ticks,
-        bins,
-        capture.start_tick,
-        skip_periods,
+        capture.tick, capture.e, capture.v, capture.excitation, capture.period_ticks, bins, capture.start_tick
     )
 
 
@@ -575,9 +567,9 @@ def regime_section(
     if velocity_offset:
         text = (
             f"regime: measured, designed and verified in motion at {velocity_offset:g} rad/s "
-            f"(lowest velocity while measuring {velocity_min:.1f} rad/s)"
+            f"(lowest velocity while measuring {velocity_min:.1f} rad/s), at an amplitude of "
+            f"{amplitude:g} rad/s"
         )
-        text += f", at an amplitude of {amplitude:g} rad/s"
     else:
         text = "regime: measured, designed and verified at standstill"
     if check is None or check.get("depends") is None:

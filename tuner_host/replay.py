@@ -1052,11 +1052,7 @@ def _replay(session: SessionLog, prbs: list[Measurement], peaking_db, max_lost_s
         messages.append(check["text"])
     # the live session's choices after the ranging: the PRBS length (from the ranging's last, the first
     # short measurement at the largest amplitude) and, in motion, the amplitude (its motion check)
-    short = [
-        used[k]
-        for k in open_loop[:-1]
-        if int(used[k].measurement.settings["excitation.prbs_bits"]) == ranging_bits
-    ]
+    short = [used[k] for k in open_loop[:-1] if _bits(used[k].measurement.settings) == ranging_bits]
     if short:
         largest = max(e.capture.spec.amplitude for e in short)
         ranging = next(e.capture for e in short if e.capture.spec.amplitude == largest)

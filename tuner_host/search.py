@@ -55,6 +55,7 @@ from scipy.signal import find_peaks
 from scipy.stats import qmc
 
 from drive_emulator.contract.filters import FIELD_RANGES, FilterSpec
+from drive_emulator.contract.model import closed_loop_response
 from drive_emulator.contract.timing import TS_V
 
 from .evaluator import LoopAssessment, assess_batch, filter_batch, pi_batch, rule_violation
@@ -338,7 +339,7 @@ class _Problem:
         batch = self.evaluate(x)
         F = self.chain(self.space.filter_params(x[None, :]), 1)
         L = pi_batch(batch.kp, batch.tn, self.f_hz) * F * self.G
-        t = np.abs(L / (1 + L))
+        t = np.abs(closed_loop_response(L))
         if self.trusted is not None:
             t = np.where(self.trusted, t, 0.0)
         peaks = np.argmax(t, axis=-1)

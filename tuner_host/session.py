@@ -184,6 +184,11 @@ class SessionState:
     velocity_min: float | None = None  # in motion: the smallest velocity in the offset's direction
 
 
+def _slots(filters: tuple[FilterSpec, ...]) -> list[FilterSpec]:
+    """`filters` in the drive's slots, in order, the free slots off."""
+    return [*filters, *[FilterSpec()] * (N_FILTER_SLOTS - len(filters))]
+
+
 def _filter_params(slot: int, spec: FilterSpec) -> dict[str, object]:
     """The slot's writes, fields first and the type last: the filter switches over in one write."""
     values: dict[str, object] = {f"filter{slot}.{name}": float(getattr(spec, name)) for name in FILTER_FIELDS}
@@ -729,8 +734,7 @@ class TuningSession:
         except _ExcitationEnded as ended:
             self.state.messages.append(f"in motion: the excitation ended ({ended.reason})")
             return amplitude
-        kp = float(self.client.get("velocity_loop.Kp"))
-        motion = self.state.motion = linear_amplitude(capture, kp)
+        motion = self.state.motion = linear_amplitude(capture, self._kp_measure)
         self.state.messages.append(motion["text"])
         return quantise_amplitude(motion["chosen_amplitude"])
 
@@ -781,15 +785,14 @@ class TuningSession:
         integral off, as the open loop was measured."""
         before = self._written
         steps: list[tuple[str, dict, float, float, tuple]] = []
-        old_slots = [FilterSpec()] * N_FILTER_SLOTS
+        old_slots = _slots(() if before is None else before.filters)
         if before is not None:
-            old_slots = [*before.filters, *[FilterSpec()] * (N_FILTER_SLOTS - len(before.filters))]
             # the integral off first: a lower gain under the same integral can lose its phase margin
             steps.append(("Tn", {"velocity_loop.Tn": 0.0}, before.Kp, 0.0, before.filters))
             steps.append(
                 ("Kp", {"velocity_loop.Kp": self._kp_measure}, self._kp_measure, 0.0, before.filters)
             )
-        new_slots = [*result.filters, *[FilterSpec()] * (N_FILTER_SLOTS - len(result.filters))]
+        new_slots = _slots(result.filters)
         for slot in range(1, N_FILTER_SLOTS + 1):
             state = tuple(f for f in (*new_slots[:slot], *old_slots[slot:]) if f.type != "off")
             steps.append(

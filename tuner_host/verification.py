@@ -27,13 +27,13 @@ from typing import TYPE_CHECKING
 import numpy as np
 from scipy.stats import norm
 
-from drive_emulator.contract.model import filter_chain_response
+from drive_emulator.contract.model import closed_loop_response, filter_chain_response
 from drive_emulator.contract.timing import TS_V
 
 from .fit import MotorData
 from .frf import LoopMeasurement
 from .inertia import stiffness_step
-from .metrics import LoopMetrics, loop_metrics
+from .metrics import LoopMetrics, loop_metrics, peak_db
 from .pi_design import PIDesign, rescaled
 from .procedure import looks_stable
 from .stability import integrators
@@ -110,9 +110,9 @@ def certain_peaking_db(measurement: LoopMeasurement) -> float:
     shared among the bins (Bonferroni: the largest of hundreds of noisy bins is not a peak); the plain
     peaking where the measurement has no scatter."""
     L = measurement.L
-    T = np.abs(L / (1 + L))
     if measurement.L_variance is None:
-        return float(20 * np.log10(np.max(T)))
+        return peak_db(L)
+    T = np.abs(closed_loop_response(L))
     z = float(norm.isf((1 - CONFIDENCE_PERCENT / 100) / L.size))
     with np.errstate(divide="ignore", invalid="ignore"):
         sigma = np.sqrt(measurement.L_variance) / (np.abs(L) * np.abs(1 + L))
