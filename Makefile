@@ -21,7 +21,8 @@ test: $(STAMP)
 	$(PY) -m pytest -q -n 2 --dist loadgroup -m 'not cpu_hogs and not realtime'
 	$(PY) -m pytest -q -m 'cpu_hogs and not realtime'
 
-# the CSP master at 1 ms SYNC in its own process against the real-time limits of issue 14 (alone, 1 min)
+# the CSP master at 1 ms SYNC in its own process against the real-time limits of issue 14 (alone, 10 s;
+# not in make test: on this 2-core machine about one SYNC a minute is still answered late)
 test-realtime: $(STAMP)
 	$(PY) -m pytest -q -m realtime
 

@@ -1,8 +1,9 @@
 """Real time with a master: the emulator in its own process, a stock CANopen CSP master in another.
 
 ``python -m benchmarks.master [--duration 60]`` starts a python-can-remote hub on 127.0.0.1 (the
-cross-process bus of machines without vcan) and ``drive-emulator run`` on it in real time, then runs
-the master in this process with nothing of ours in between: canopen's ``BaseNode402`` on the committed
+cross-process bus of machines without vcan) and ``drive-emulator run`` on it in real time (SCHED_FIFO
+priority ``EMULATOR_RT_PRIORITY`` where this process may give it: ``--realtime-priority``), then runs the
+master in this process with nothing of ours in between: canopen's ``BaseNode402`` on the committed
 EDS configures the PDOs in PRE-OPERATIONAL (TPDO1 statusword + mode display + velocity actual, event
 10 ms; TPDO4 position actual 0x6064 + following error 0x60F4 at every SYNC; RPDO1 controlword + mode;
 RPDO2 target position 0x607A, applied at the next SYNC), sets 0x1006 = 1000 us, switches the stream on
@@ -19,11 +20,11 @@ What is measured, over the run (the stream, SYNC and profile on):
 
 - late chunks: the emulator's ``PacingStats`` (``drive-emulator run --stats-json``): chunks of 4 velocity
   ticks (1 ms) that finished after the due start of the next one, as a share of all chunks;
-- SYNC answers: the drive's PDO statistics (0x2150: SYNCs handled, answered later than one velocity tick
-  (250 us) after the receive thread took them, the longest answer) and the distribution of the answer
-  times (``emulator.SyncTimer``), in wall time and in drive time: the drive's clock at the answer, in
-  ticks after the tick boundary that followed the SYNC's arrival (a drive samples a SYNC at its next
-  velocity tick: 0; the pacer's ``catch_up`` at the SYNC's arrival makes it so);
+- SYNC answers (``emulator.SyncTimer`` and the drive's PDO statistics 0x2150): the firmware thread reads
+  each SYNC and answers it at the next tick boundary; a SYNC is answered late by more than one velocity
+  tick when its TPDOs reach the bus after the boundary one tick after that one (the limit); also the
+  answers that took longer than 250 us from the read (stricter), the distribution of the answer times,
+  the drive time at which each SYNC took effect, and the frames' delivery from the hub to the drive;
 - frames lost: the drive's count (0x2120 sub 5) and the stream ticks missing at the master by the
   frames' tick counter; the TPDO4 answers received against the SYNCs the drive handled;
 - the following error (peak, RMS) the drive reported by TPDO4 during the moves.
@@ -60,6 +61,7 @@ MOVE_RAD = 3.0  # each move of the profile, back and forth
 MOVE_V, MOVE_A, MOVE_J = 20.0, 400.0, 20000.0  # rad/s, rad/s^2, rad/s^3
 DWELL_S = 0.2  # at rest between two moves
 STREAM_COB = 0x280 + NODE_ID
+EMULATOR_RT_PRIORITY = 50  # SCHED_FIFO for the drive's threads, where permitted (``--realtime-priority``)
 ENV = {**os.environ, "PYTHONUNBUFFERED": "1"}
 
 
@@ -97,6 +99,9 @@ def emulator_process(
     pacing: str = "realtime",
     program: tuple[str, ...] = ("-m", "drive_emulator"),
     start_timeout_s: float = 120.0,
+    realtime_priority: int = 0,
+    drive_cpus: tuple[int, ...] = (),
+    host_cpus: tuple[int, ...] = (),
 ) -> Iterator[tuple[str, str, subprocess.Popen, dict[str, int]]]:
     """``drive-emulator run`` in a process of its own (and, without `interface`, a python-can-remote hub
     on 127.0.0.1 for it); yields (interface, channel, the drive's Popen, {"emulator": pid, "hub": pid}).
@@ -113,6 +118,8 @@ def emulator_process(
                     [sys.executable, *hub], stdout=subprocess.DEVNULL, stderr=subprocess.DEVNULL, env=ENV
                 )
             )
+            if host_cpus:  # the hub beside the master, away from the drive's core
+                os.sched_setaffinity(processes[-1].pid, host_cpus)
             interface, channel = "remote", f"ws://127.0.0.1:{port}/"
             time.sleep(1.5)
         assert channel is not None
@@ -121,6 +128,8 @@ def emulator_process(
             *("run", "--interface", interface, "--channel", channel),
             *("--pacing", pacing, "--param-file", str(workdir / "params.json")),
             *("--stats-json", str(workdir / "emulator.json")),
+            *(("--realtime-priority", str(realtime_priority)) if realtime_priority else ()),
+            *(("--cpus", ",".join(map(str, drive_cpus))) if drive_cpus else ()),
         ]
         err_path = workdir / "emulator.err"
         with err_path.open("w") as err:  # a file: its status lines never fill a pipe
@@ -138,6 +147,26 @@ def emulator_process(
     finally:
         for process in reversed(processes):
             _stop(process)
+
+
+def default_realtime_priority() -> int:
+    """``EMULATOR_RT_PRIORITY`` where this process may use SCHED_FIFO (root, or RLIMIT_RTPRIO allows it),
+    else 0 (the normal policy)."""
+    import resource
+
+    if not hasattr(os, "sched_setscheduler"):
+        return 0
+    allowed = os.geteuid() == 0 or resource.getrlimit(resource.RLIMIT_RTPRIO)[0] >= EMULATOR_RT_PRIORITY
+    return EMULATOR_RT_PRIORITY if allowed else 0
+
+
+def cpu_split() -> tuple[tuple[int, ...], tuple[int, ...]]:
+    """(the drive's CPU, the hub's and the master's CPUs): the last CPU this process may use for the
+    drive, the others for the rest; ((), ()) on a single CPU or without sched_setaffinity."""
+    if not hasattr(os, "sched_getaffinity"):
+        return (), ()
+    cpus = sorted(os.sched_getaffinity(0))
+    return ((cpus[-1],), tuple(cpus[:-1])) if len(cpus) >= 2 else ((), ())
 
 
 def profile_targets(start_rad: float, n_cycles: int, period_s: float) -> np.ndarray:
@@ -341,16 +370,34 @@ def run(
     workdir: Path | None = None,
     program: tuple[str, ...] = ("-m", "drive_emulator"),
     start_timeout_s: float = 120.0,
+    realtime_priority: int | None = None,
 ) -> dict:
     """The whole measurement: the emulator (and the hub) as processes, the master here; the figures.
     `workdir` keeps the emulator's stderr and stats (default: a temporary folder)."""
     scale = 1.0 if pacing == "realtime" else float(pacing)
+    if realtime_priority is None:  # scaled pacing (the VM check) leaves the drive idle most of the time
+        realtime_priority = default_realtime_priority() if pacing == "realtime" else 0
+    drive_cpus, host_cpus = cpu_split() if realtime_priority else ((), ())
     with contextlib.ExitStack() as stack:
         if workdir is None:
             workdir = Path(stack.enter_context(tempfile.TemporaryDirectory(prefix="master-bench-")))
         workdir.mkdir(parents=True, exist_ok=True)
-        spawned = emulator_process(workdir, interface, channel, pacing, program, start_timeout_s)
+        spawned = emulator_process(
+            workdir,
+            interface,
+            channel,
+            pacing,
+            program,
+            start_timeout_s,
+            realtime_priority,
+            drive_cpus,
+            host_cpus,
+        )
+
         with spawned as (iface, chan, drive, pids):
+            if host_cpus:  # the master beside the hub (after the drive started: it inherits the mask)
+                stack.callback(os.sched_setaffinity, 0, os.sched_getaffinity(0))
+                os.sched_setaffinity(0, host_cpus)
             master = csp_master(iface, chan, duration_s, decimation, scale, log, pids)
             rc = _stop(drive)
         stats_path = workdir / "emulator.json"
@@ -368,6 +415,9 @@ def run(
         "transport": "python-can-remote hub on 127.0.0.1" if interface is None else f"{interface}:{channel}",
         "pacing": pacing,
         "stream_decimation": decimation,
+        "realtime_priority": realtime_priority,
+        "drive_cpus": list(drive_cpus),
+        "host_cpus": list(host_cpus),
         "emulator_exit_code": rc,
         "late_chunks": pacing_stats["overruns"],
         "chunks": pacing_stats["chunks"],
@@ -385,8 +435,11 @@ def run(
         "emulator_nodes": emulator["nodes"],
         "load_average": os.getloadavg(),
     }
-    # in real time the drive's own count (0x2150 sub 2: answered later than 250 us of wall time); under
-    # scaled pacing a velocity tick lasts 250 us / scale of wall time, which the SYNC timer uses
+    # the issue's limit: no SYNC answered late by more than one velocity tick, i.e. its TPDOs handed to the
+    # bus before the boundary one tick after the one it is sampled at (the SYNC timer, in the wall time of
+    # the pacing: a tick lasts 250 us / scale); and, stricter, how many took longer than one tick of wall
+    # time from their arrival (0x2150 sub 2 in real time)
+    result["syncs_late_beyond_a_tick"] = sync["late_beyond_a_tick"]
     result["syncs_late_in_ticks"] = sync["late"] if scale != 1.0 else max(sync["late"], stats["syncs_late"])
     result["passes"] = bool(
         master["finished"]
@@ -394,7 +447,7 @@ def run(
         and master["teardown_error"] is None
         and rc == 0
         and result["late_chunk_share"] <= LATE_CHUNKS_MAX
-        and result["syncs_late_in_ticks"] == 0
+        and result["syncs_late_beyond_a_tick"] == 0
         and result["sync_drive_ticks_late_max"] <= SYNC_LATE_TICKS_MAX
         and result["frames_lost"] == 0
     )
@@ -406,12 +459,14 @@ def bench_row(r: dict) -> tuple[str, str, str]:
     s = r["sync_answer"]
     return (
         f"CSP master at 1 ms SYNC in its own process, stream on (decimation {r['stream_decimation']}), "
-        f"{r['duration_s']:g} s: late chunks / SYNCs answered late",
-        f"{r['late_chunk_share'] * 100:.3f} % / {r['syncs_late_in_ticks']} of {r['syncs_answered']}",
-        f"{r['late_chunks']} of {r['chunks']} chunks; SYNC answer p50 {s['p50_us']:.0f} us, p99 "
+        f"{r['duration_s']:g} s: late chunks / SYNCs answered late by more than one tick",
+        f"{r['late_chunk_share'] * 100:.3f} % / {r['syncs_late_beyond_a_tick']} of {r['syncs_answered']}",
+        f"{r['late_chunks']} of {r['chunks']} chunks; {r['syncs_late_in_ticks']} SYNCs answered later than "
+        f"{s['tick_s'] * 1e6:.0f} us after their arrival; SYNC answer p50 {s['p50_us']:.0f} us, p99 "
         f"{s['p99_us']:.0f} us, p99.9 {s['p999_us']:.0f} us, max {r['sync_latency_max_us']} us; in drive "
         f"time at most {r['sync_drive_ticks_late_max']} tick(s) after the next boundary; frames lost "
-        f"{r['frames_lost']}; following error peak "
+        f"{r['frames_lost']}; delivery from the bus p50 {s['delivery_p50_us']:.0f} us, p99 "
+        f"{s['delivery_p99_us']:.0f} us; following error peak "
         f"{r['master']['following_error_peak_rad'] * 1e3:.2f} mrad; CPU "
         + ", ".join(f"{k} {v * 100:.0f} %" for k, v in r["master"]["cpu_share"].items())
         + f"; load average {r['load_average'][0]:.1f}",
@@ -430,6 +485,12 @@ def main(argv: list[str] | None = None) -> int:
     parser.add_argument(
         "--start-timeout", type=float, default=120.0, help="wait this long for the emulator to start, s"
     )
+    parser.add_argument(
+        "--realtime-priority",
+        type=int,
+        help=f"the emulator's SCHED_FIFO priority, 0: the normal policy (default in real time "
+        f"{EMULATOR_RT_PRIORITY} where permitted, else 0)",
+    )
     args = parser.parse_args(argv)
     result = run(
         args.duration,
@@ -439,6 +500,7 @@ def main(argv: list[str] | None = None) -> int:
         args.pacing,
         workdir=args.workdir,
         start_timeout_s=args.start_timeout,
+        realtime_priority=args.realtime_priority,
     )
     if args.json:
         Path(args.json).write_text(json.dumps(result, indent=2, default=float) + "\n")

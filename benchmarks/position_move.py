@@ -29,7 +29,8 @@ import numpy as np
 from drive_emulator.contract.plant import load_plant
 from drive_emulator.contract.timing import TS_V
 from drive_emulator.firmware import Firmware
-from tuner_host.position import DEFAULT_POSITION_WINDOW_RAD, rule_of_thumb_kv
+from tuner_host.position_design import rule_of_thumb_kv
+from tuner_host.position_move import DEFAULT_POSITION_WINDOW_RAD
 
 TUNING_PREFIXES = ("velocity_loop.", "filter", "position_loop.", "profile.")
 RESIDUAL_S = 0.4  # the record after the profile's end, s

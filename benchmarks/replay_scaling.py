@@ -55,7 +55,8 @@ def base_session(folder: Path) -> Path:
         network.connect(interface="virtual", channel=channel, receive_own_messages=True)
         client = DriveClient(network, 1)
         try:
-            report = TuningSession(network, client, TuneOptions(), report_dir=folder / "report").run()
+            options = TuneOptions(loops=("velocity",))  # the velocity loop's log, as the rows were measured
+            report = TuningSession(network, client, options, report_dir=folder / "report").run()
         finally:
             client.close()
     finally:

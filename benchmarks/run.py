@@ -239,9 +239,9 @@ def tuning_run(stem: str, strategy: str, options: dict) -> dict:
             drive.start(drive_bus, pacing="free")
             network.connect(interface="virtual", channel=channel, receive_own_messages=True)
             client = DriveClient(network, 1)
-            session = TuningSession(
-                network, client, TuneOptions(strategy=strategy, **options), report_dir=Path(scratch) / "r"
-            )
+            # the velocity loop unless `options` name the loops (the position rows do)
+            tune_options = TuneOptions(**{"loops": ("velocity",), "strategy": strategy, **options})
+            session = TuningSession(network, client, tune_options, report_dir=Path(scratch) / "r")
             try:
                 report = session.run()
             except TuningError as error:

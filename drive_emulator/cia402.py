@@ -11,11 +11,15 @@ READY TO SWITCH ON          0x0021                     off
 SWITCHED ON                 0x0023                     off
 OPERATION ENABLED           0x0027                     on
 QUICK STOP ACTIVE           0x0007                     on (velocity command 0)
+FAULT REACTION ACTIVE       0x000F (mask 0x004F)       on (braking on the 0x605E ramp)
 FAULT                       0x0008 (mask 0x004F)       off
 ==========================  =========================  ===========================
 
 Bit 9 (remote) is always set; bit 7 (warning) and bit 11 (internal limit active) are supplied by the
-node. Fault reset is the rising edge of controlword bit 7.
+node. Fault reset is the rising edge of controlword bit 7, in FAULT only. A fault the firmware brakes for
+(the fault reaction, 0x605E) is FAULT REACTION ACTIVE until the motor stands still and the firmware
+switches the power stage off, then FAULT; the controlword changes nothing meanwhile (no disable, no fault
+reset: the reaction is the drive's own and runs to its end).
 
 ``ModeControl`` runs the modes of operation (0x6060) on the firmware: what a target, a controlword's
 operation-mode bits (4 new set-point, 5 change set immediately, 6 relative, 8 halt) and a SYNC do in
@@ -56,6 +60,7 @@ from .contract import bus
 from .contract.bus import (
     CW_FAULT_RESET,
     FAULT,
+    FAULT_REACTION_ACTIVE,
     OPERATION_ENABLED,
     QUICK_STOP_ACTIVE,
     READY_TO_SWITCH_ON,
@@ -69,6 +74,7 @@ from .contract.bus import (
     VOLTAGE_ENABLED,
 )
 from .contract.timing import TS_V
+from .kernel import STANDSTILL_RAD_S
 from .params import ParameterRangeError
 
 if TYPE_CHECKING:
@@ -86,7 +92,8 @@ class Cia402StateMachine:
 
     @property
     def powered(self) -> bool:
-        """Whether the power stage should be on."""
+        """Whether the host's commands keep the power stage on (in FAULT REACTION ACTIVE the firmware
+        holds it on by itself until standstill)."""
         return self.state in (OPERATION_ENABLED, QUICK_STOP_ACTIVE)
 
     def statusword(
@@ -98,7 +105,8 @@ class Cia402StateMachine:
     ) -> int:
         """The statusword of the state, with the flags and the operation-mode bits 12, 13 (`mode_bits`)."""
         word = STATUSWORD_PATTERNS[self.state] | STATUS_REMOTE
-        if self.state in (READY_TO_SWITCH_ON, SWITCHED_ON, OPERATION_ENABLED, QUICK_STOP_ACTIVE):
+        on = (READY_TO_SWITCH_ON, SWITCHED_ON, OPERATION_ENABLED, QUICK_STOP_ACTIVE, FAULT_REACTION_ACTIVE)
+        if self.state in on:
             word |= VOLTAGE_ENABLED
         if self.state in (READY_TO_SWITCH_ON, SWITCHED_ON, OPERATION_ENABLED):
             word |= 1 << 5  # the quick-stop bit is 1 while quick stop is NOT active
@@ -110,13 +118,16 @@ class Cia402StateMachine:
             word |= STATUS_TARGET_REACHED
         return word | (mode_bits & (bus.STATUS_OPERATION_MODE_12 | bus.STATUS_OPERATION_MODE_13))
 
-    def fault(self) -> None:
-        self.state = FAULT
+    def fault(self, reacting: bool = False) -> None:
+        """A fault latched: FAULT, or FAULT REACTION ACTIVE while the firmware brakes (`reacting`)."""
+        self.state = FAULT_REACTION_ACTIVE if reacting else FAULT
 
     def controlword_written(self, cw: int) -> None:
         """Apply controlword `cw` (UNSIGNED16)."""
         rising_reset = bool(cw & CW_FAULT_RESET) and not (self.controlword & CW_FAULT_RESET)
         self.controlword = cw & 0xFFFF
+        if self.state == FAULT_REACTION_ACTIVE:
+            return  # the reaction runs to its end; a fault reset needs a new rising edge in FAULT
         if self.state == FAULT:
             if rising_reset:
                 self.fault_reset_requested = True
@@ -138,8 +149,9 @@ class Cia402StateMachine:
             self.state = OPERATION_ENABLED  # enable operation (also straight from READY TO SWITCH ON)
 
 
-SPEED_ZERO_RAD_S = 0.5
-"""pv statusword bit 12 (speed = 0) and the halted pp bit 10: |velocity| below this, rad/s (~5 rpm)."""
+SPEED_ZERO_RAD_S = STANDSTILL_RAD_S
+"""pv statusword bit 12 (speed = 0) and the halted pp bit 10: |velocity| below this, rad/s (~5 rpm), the
+firmware's standstill that ends a fault reaction."""
 VELOCITY_REACHED_SHARE = 0.01
 """pv bit 10 (target reached): |velocity - target| within 1 % of the target (at least 0.01 rad/s)."""
 DEFAULT_SYNC_PERIOD_S = 0.001

@@ -3,6 +3,7 @@
 from __future__ import annotations
 
 import argparse
+import os
 import signal
 import sys
 import threading
@@ -69,7 +70,7 @@ def cmd_simulate(args: argparse.Namespace) -> int:
         + (f", faults {', '.join(status.faults)}" if status.faults else "")
         + f", excitation end: {status.excitation_end}; wrote {args.out}"
     )
-    return 0 if status.state != "fault" else 3
+    return 3 if status.state in ("fault", "fault_reaction") else 0
 
 
 def _parse_axes(args: argparse.Namespace) -> list[tuple[int, str]]:
@@ -114,6 +115,12 @@ def _run(args: argparse.Namespace, stop: threading.Event) -> int:
     from .emulator import DriveEmulator, EmulatorRack
 
     scale = parse_pacing(args.pacing)
+    if args.cpus:
+        _set_cpus(args.cpus)
+    if args.realtime_priority:
+        if scale is None:  # a free-running loop never blocks: under SCHED_FIFO it would hold a core
+            raise ValueError("--realtime-priority needs a paced run (--pacing realtime or a factor)")
+        _set_realtime_priority(args.realtime_priority)
     axes = []
     for node_id, spec in _parse_axes(args):
         param_file = (args.param_file if len(args.axis) <= 1 else None) or _param_file(spec, node_id)
@@ -129,15 +136,17 @@ def _run(args: argparse.Namespace, stop: threading.Event) -> int:
         return 2
     rack = EmulatorRack(axes)
     try:
-        rack.start(bus, "free" if scale is None else scale, args.bitrate)
+        rack.start(bus, "free" if scale is None else scale, args.bitrate, own_process=True)
         ids = ", ".join(str(axis.node_id) for axis in axes)
         print(
             f"drive-emulator: node(s) {ids} on {args.interface}:{args.channel}; Ctrl-C stops", file=sys.stderr
         )
         started = time.monotonic()
-        while rack.error is None and not stop.wait(0.5):
+        line = [""]
+
+        def status_line() -> None:  # the firmware thread, where it chooses; the main thread prints
             elapsed = time.monotonic() - started
-            stats = rack.pacing_stats
+            overruns, chunks = rack.overruns
             parts = []
             for axis in axes:
                 node = axis.node
@@ -149,17 +158,18 @@ def _run(args: argparse.Namespace, stop: threading.Event) -> int:
             bits = sum(axis.node.bits_sent for axis in axes)
             load = bits / max(elapsed, 1e-9) / args.bitrate * 100.0
             lost = sum(axis.node.frames_lost for axis in axes)
-            print(
+            line[0] = (
                 "\r"
                 + " | ".join(parts)
-                + f" | bus {load:5.1f} % | overruns {stats.overruns if stats else 0}"
-                + (f" ({stats.late_share * 100:.2f} % of the chunks)" if stats and stats.overruns else "")
+                + f" | bus {load:5.1f} % | overruns {overruns}"
+                + (f" ({overruns / chunks * 100:.2f} % of the chunks)" if overruns else "")
                 + (f" | frames lost {lost}" if lost else "")
-                + "   ",
-                end="",
-                file=sys.stderr,
-                flush=True,
+                + "   "
             )
+
+        rack.status_callback = status_line
+        while rack.error is None and not stop.wait(0.5):
+            print(line[0], end="", file=sys.stderr, flush=True)  # a slow terminal never holds the drive
         if rack.error is not None:
             print(f"\ndrive-emulator: error: the firmware thread stopped: {rack.error}", file=sys.stderr)
             return 1
@@ -170,6 +180,54 @@ def _run(args: argparse.Namespace, stop: threading.Event) -> int:
             _write_stats(Path(args.stats_json), rack)
         rack.stop()
         bus.shutdown()
+
+
+def _set_cpus(text: str) -> None:
+    """``--cpus``: this process and the threads it starts later on the CPUs listed.
+
+    Raises
+    ------
+    ValueError
+        A list that is not CPU numbers of this machine (names them and the allowed range).
+    """
+    if not hasattr(os, "sched_setaffinity"):
+        raise ValueError("--cpus needs Linux (os.sched_setaffinity)")
+    available = sorted(os.sched_getaffinity(0))
+    try:
+        cpus = {int(part) for part in text.split(",")}
+    except ValueError:
+        raise ValueError(f"--cpus expects comma-separated CPU numbers (got {text!r})") from None
+    if not cpus or not cpus <= set(available):
+        raise ValueError(f"--cpus must be CPUs of {available} (got {text!r})")
+    os.sched_setaffinity(0, cpus)
+
+
+def _set_realtime_priority(priority: int) -> None:
+    """SCHED_FIFO at `priority` for this thread and the threads it starts later (the firmware thread, which
+    receives the frames too): neither the host's processes nor other work on the machine can delay a chunk
+    or a SYNC answer by taking the CPU from it. The whole process, not the firmware thread alone: a thread
+    of the normal policy holding the interpreter lock could be preempted with it and stall the drive for a
+    switch interval (5 ms).
+
+    Raises
+    ------
+    ValueError
+        Priority outside the policy's range, or the policy not available here.
+    OSError
+        Not permitted (needs root or CAP_SYS_NICE), with what to do.
+    """
+    if not hasattr(os, "sched_setscheduler"):
+        raise ValueError("--realtime-priority needs Linux (os.sched_setscheduler)")
+    low, high = os.sched_get_priority_min(os.SCHED_FIFO), os.sched_get_priority_max(os.SCHED_FIFO)
+    if not low <= priority <= high:
+        raise ValueError(f"--realtime-priority must be in [{low}, {high}] (got {priority})")
+    try:
+        os.sched_setscheduler(0, os.SCHED_FIFO, os.sched_param(priority))
+    except PermissionError as error:
+        raise OSError(
+            f"--realtime-priority {priority}: not permitted ({error.strerror}); run as root, give the "
+            "interpreter CAP_SYS_NICE or raise RLIMIT_RTPRIO, or leave the option out"
+        ) from None
 
 
 def _write_stats(path: Path, rack) -> None:
@@ -227,6 +285,21 @@ def build_parser() -> argparse.ArgumentParser:
         "--param-file",
         help="where 0x1010 stores the parameters (default: beside a plant file, or "
         "<plant>.node<id>.params.json in the current directory for a packaged plant)",
+    )
+    run.add_argument(
+        "--realtime-priority",
+        type=int,
+        default=0,
+        metavar="1..99",
+        help="run the drive's threads under the SCHED_FIFO real-time policy at this priority (Linux, root or "
+        "CAP_SYS_NICE); 0 (default): the normal policy",
+    )
+    run.add_argument(
+        "--cpus",
+        metavar="LIST",
+        help="run the drive on these CPUs only (comma-separated numbers, Linux sched_setaffinity): with "
+        "--realtime-priority, a core of its own keeps the host's processes and their network interrupts "
+        "away from it",
     )
     run.add_argument(
         "--stats-json",

@@ -5,16 +5,19 @@
 >>> with drive.start(bus, pacing="free"):
 ...     ...  # talk to node 1 over another handle of the "demo" bus
 
-Several axes share one bus and one firmware thread through ``EmulatorRack`` (one python-can notifier
-per bus: two would split the received frames between them). The firmware thread runs the fixed steps in
-chunks under the chosen pacing and serves the CAN nodes between chunks; python-can's notifier thread only
-handles received frames, which reach the firmware through its lock, between two velocity ticks.
+Several axes share one bus and one firmware thread through ``EmulatorRack`` (one receiver per bus: two
+would split the received frames between them). The firmware thread runs the fixed steps in
+chunks under the chosen pacing and, between chunks, receives and handles the frames (no notifier thread:
+one thread runs the drive, as its firmware would), serves the CAN nodes and answers each SYNC at the tick
+boundary after its arrival (``Pacer.at_boundary``).
 """
 
 from __future__ import annotations
 
-import contextlib
 import dataclasses
+import gc
+import logging
+import math
 import os
 import threading
 import time
@@ -29,76 +32,73 @@ from .contract.timing import TS_V
 from .firmware import Firmware
 from .node import DriveNetwork, DriveNode
 from .pacing import Pacer, PacingStats, parse_pacing
+from .pdo import delivery_delay
+
+logger = logging.getLogger(__name__)
 
 FREE_RUNNING_CHUNK_TICKS = 40  # 10 ms of drive time between CAN services when free-running
 PACED_CHUNK_TICKS = 4  # 1 ms in real time
-SYNC_COB_ID = 0x080  # the default SYNC (0x1005) whose answer times ``SyncTimer`` records
+ARRIVAL_STAMPING_BUSES = frozenset({"SocketcanBus", "VirtualBus"})
+"""python-can buses whose receive timestamp is the frame's arrival at this process (in this machine's
+``time.time``): a SYNC's arrival is taken from it, so the time it waited unread counts in its answer."""
+NO_SYNC_S = 0.005  # no SYNC answered for this long: housekeeping between chunks
+STATUS_PERIOD_S = 0.5
+RECEIVE_STALE_S = 0.01  # no read found the queue empty for this long: read before the CAN service
+RECEIVE_BATCH = 64  # frames handled at most before the firmware thread looks at its schedule again
 SYNC_SAMPLES = 1 << 20  # SYNC answer times kept (at 1 ms SYNC: 17 minutes)
 
 
 class SyncTimer:
-    """How long the drives of a rack take to answer each SYNC, seen from the receive thread: from the
-    moment the SYNC frame is dispatched to this process's first listener (subscribed before any node's)
-    to the moment the nodes' SYNC consumers (``pdo.PdoService.on_sync``: RPDOs applied, SYNC handlers
-    run, SYNC TPDOs handed to the bus) have returned. Only SYNCs that reach an OPERATIONAL node count
-    (the others are not answered). Times in wall seconds; `tick_s` is one velocity tick of wall time
-    (``TS_V``, 250 us, in real time; ``TS_V / scale`` under scaled pacing).
+    """How long the drives of a rack take to answer each SYNC: from its arrival (the receive thread took
+    it) to its TPDOs handed to the bus, in wall time, and in drive time how many velocity ticks after the
+    tick boundary that followed its arrival it took effect (RPDOs applied, TPDOs sampled); and how long the
+    frame took from the bus to the drive (the interface's receive timestamp to the receive thread: the
+    hub's or the kernel's part). Fed by the nodes' PDO services (``PdoService.sync_observer``). `tick_s` is
+    one velocity tick of wall time (``TS_V``, 250 us, in real time; ``TS_V / scale`` under scaled pacing).
     """
 
     def __init__(self, capacity: int = SYNC_SAMPLES, tick_s: float = TS_V) -> None:
         self.tick_s = tick_s
         self._answer_s = np.zeros(capacity)
         self._ticks_late = np.zeros(capacity, dtype=np.int64)
-        self._due_tick: int | None = None
+        self._delivery_s = np.zeros(capacity)
         self.count = 0
-        self._arrived: float | None = None
-        self._operational: Callable[[], bool] = lambda: False
-        self._handled: Callable[[], int] = lambda: 0
-        self.catch_up: Callable[[], object] = lambda: None
-        """Called at each SYNC's arrival, before the nodes' SYNC consumers (the rack: ``Pacer.catch_up``)."""
-        self.ticks_due_at: Callable[[float], int | None] = lambda wall: None
-        """The drive's clock due at a wall time (``Pacer.ticks_due_at``)."""
-        self.ticks: Callable[[], int | None] = lambda: None
-        """Ticks run so far (``Pacer.ticks``)."""
-        self._handled_before = 0
-        self.unmatched = 0
-        """SYNCs not timed: no node's SYNC consumer had handled them when ``answered`` ran."""
+        self.beyond_a_tick = 0
+        """SYNCs whose TPDOs went to the bus after the boundary one tick after the one the SYNC was due
+        at: answered late by more than one velocity tick."""
 
-    def arrived(self, can_id: int, data: bytes, timestamp: float) -> None:
-        self._arrived = time.monotonic()
-        self._due_tick = self.ticks_due_at(time.perf_counter())
-        self._handled_before = self._handled()
-        # paced: the drives' clock to the next tick boundary first, where the SYNC then takes effect
-        self.catch_up()
+    def arrays(self) -> tuple[np.ndarray, ...]:
+        """The sample buffers (answer times, ticks late, delivery delays)."""
+        return self._answer_s, self._ticks_late, self._delivery_s
 
-    def answered(self, can_id: int, data: bytes, timestamp: float) -> None:
-        arrived, self._arrived = self._arrived, None
-        if arrived is None or not self._operational():
-            return
-        if self._handled() == self._handled_before:
-            # no consumer handled this SYNC before this listener (one re-subscribed after it): not timed
-            self.unmatched += 1
-            return
-        self._answer_s[self.count % self._answer_s.size] = time.monotonic() - arrived
-        due, ticks = self._due_tick, self.ticks()
-        self._ticks_late[self.count % self._answer_s.size] = (
-            0 if due is None or ticks is None else ticks - due
-        )
+    def record(
+        self, answer_s: float, ticks_late: int, delivery_s: float | None = None, beyond_a_tick: bool = False
+    ) -> None:
+        """One SYNC answered `answer_s` after its arrival, `ticks_late` ticks after its boundary, its TPDOs
+        handed to the bus later than one tick after that boundary (`beyond_a_tick`) or not; it took
+        `delivery_s` from the bus to the drive (None: the interface's timestamps are of another clock)."""
+        k = self.count % self._answer_s.size
+        self._answer_s[k] = answer_s
+        self._ticks_late[k] = ticks_late
+        self._delivery_s[k] = math.nan if delivery_s is None else delivery_s
+        self.beyond_a_tick += beyond_a_tick
         self.count += 1
 
     def summary(self) -> dict[str, float | int | list[int]]:
-        """``tick_s``, ``syncs``, ``late`` (answered more than one tick after arrival), ``p50_us``,
+        """``tick_s``, ``syncs``, ``late`` (answered more than one tick of wall time after arrival),
+        ``late_beyond_a_tick`` (answered after the boundary one tick after the one it was due at), ``p50_us``,
         ``p99_us``, ``p999_us``, ``max_us``, ``ticks_histogram`` (SYNCs answered within 1, 2, 3, 4 and
         more than 4 ticks of wall time), and in drive time ``drive_ticks_late_max`` and
-        ``drive_ticks_late_histogram`` (0, 1, 2, 3, 4 or more): the drive's clock when the SYNC was
-        answered, in ticks after the next tick boundary following its arrival (0: taken at that boundary,
-        as a drive samples a SYNC at its next velocity tick; an upper bound, read after the answer)."""
+        ``drive_ticks_late_histogram`` (0, 1, 2, 3, 4 or more): the ticks after the boundary that followed
+        its arrival at which the SYNC took effect (0: at that boundary, as a drive samples a SYNC at its
+        next velocity tick)."""
         held = self._answer_s[: min(self.count, self._answer_s.size)]
         if held.size == 0:
             return {
                 "tick_s": self.tick_s,
                 "syncs": 0,
                 "late": 0,
+                "late_beyond_a_tick": 0,
                 "p50_us": 0.0,
                 "p99_us": 0.0,
                 "p999_us": 0.0,
@@ -106,7 +106,9 @@ class SyncTimer:
                 "ticks_histogram": [0] * 5,
                 "drive_ticks_late_max": 0,
                 "drive_ticks_late_histogram": [0] * 5,
-                "unmatched": self.unmatched,
+                "delivery_p50_us": math.nan,
+                "delivery_p99_us": math.nan,
+                "delivery_max_us": math.nan,
             }
         in_ticks = np.minimum(np.floor(held / self.tick_s), 4).astype(int)
         ticks_late = self._ticks_late[: held.size]
@@ -114,6 +116,7 @@ class SyncTimer:
             "tick_s": self.tick_s,
             "syncs": self.count,
             "late": int(np.count_nonzero(held > self.tick_s)),
+            "late_beyond_a_tick": self.beyond_a_tick,
             "p50_us": float(np.percentile(held, 50) * 1e6),
             "p99_us": float(np.percentile(held, 99) * 1e6),
             "p999_us": float(np.percentile(held, 99.9) * 1e6),
@@ -121,8 +124,21 @@ class SyncTimer:
             "ticks_histogram": np.bincount(in_ticks, minlength=5).tolist(),
             "drive_ticks_late_max": int(ticks_late.max()),
             "drive_ticks_late_histogram": np.bincount(np.clip(ticks_late, 0, 4), minlength=5).tolist(),
-            "unmatched": self.unmatched,
+            **_delivery_figures(self._delivery_s[: held.size]),
         }
+
+
+def _delivery_figures(delivery_s: np.ndarray) -> dict[str, float]:
+    """p50, p99 and max of the delivery delays that were measured, us (NaN: none was)."""
+    measured = delivery_s[np.isfinite(delivery_s)]
+    if measured.size == 0:
+        return {"delivery_p50_us": math.nan, "delivery_p99_us": math.nan, "delivery_max_us": math.nan}
+    p50, p99 = np.percentile(measured, [50, 99]) * 1e6
+    return {
+        "delivery_p50_us": float(p50),
+        "delivery_p99_us": float(p99),
+        "delivery_max_us": float(measured.max() * 1e6),
+    }
 
 
 class DriveEmulator:
@@ -190,41 +206,93 @@ class EmulatorRack:
         self._stop = threading.Event()
         self._pacer: Pacer | None = None
         self.error: BaseException | None = None
+        self.bus_error: BaseException | None = None
+        """The last error the bus raised on receiving (the drive ran on)."""
         self.sync_timer = SyncTimer()
+        self._own_process = False
+        self._last_sync_answer = 0.0
+        self.status_callback: Callable[[], None] | None = None
+        """Called by the firmware thread every ``STATUS_PERIOD_S`` where it does its housekeeping (the CLI's
+        status line: no other thread takes the interpreter from the drive twice a second)."""
+        self._status_due = 0.0
         """Answer times of the SYNCs (``SyncTimer``)."""
 
-    def start(self, bus: can.BusABC, pacing: str | float = "realtime", bitrate: float = 1e6) -> EmulatorRack:
+    def start(
+        self,
+        bus: can.BusABC,
+        pacing: str | float = "realtime",
+        bitrate: float = 1e6,
+        own_process: bool = False,
+    ) -> EmulatorRack:
+        """Put the axes on `bus` and start the firmware thread.
+
+        `own_process`: the process runs only the drive (``drive-emulator run``). Before the thread starts,
+        its garbage is collected once and what exists is frozen (it lives as long as the drive; a full pass
+        of the collector held the firmware thread for 100 ms among the dictionaries' and the compiler's
+        objects), and the memory the drive writes as it runs (recorder rings, timing statistics) is
+        touched, so that no first write of a page stalls a tick. While it runs the collector's automatic
+        passes are off: the firmware thread collects right after a SYNC answer (the next SYNC is a period
+        away), or between chunks when no SYNC comes (``_housekeeping``), so that no pass (0.1 to 1.8 ms
+        for the young generations) falls inside a SYNC answer."""
         scale = parse_pacing(pacing)
         for axis in self.axes:
             axis.firmware.prepare()
+        # no notifier: the firmware thread is the drive's receiver (``_receive``)
         network = DriveNetwork(bus, bitrate)
-        network.connect()  # the bus is given: this only starts the notifier
         self.network = network
-        # the SYNC timer's first listener before the nodes' SYNC consumers, its second after them
+        self._stamps_arrival = type(bus).__name__ in ARRIVAL_STAMPING_BUSES
         self.sync_timer.tick_s = TS_V / (scale or 1.0)
-        network.subscribe(SYNC_COB_ID, self.sync_timer.arrived)
-        for axis in self.axes:
-            axis.node = DriveNode(axis.firmware, axis.node_id, network, axis.param_file)
-        network.subscribe(SYNC_COB_ID, self.sync_timer.answered)
-        self.sync_timer._operational = lambda: any(
-            axis.node is not None and axis.node.nmt_state == "OPERATIONAL" for axis in self.axes
-        )
-        self.sync_timer._handled = lambda: sum(
-            axis.node.pdo.statistics.syncs_received
-            for axis in self.axes
-            if axis.node is not None and hasattr(axis.node, "pdo")
-        )
-        for axis in self.axes:
-            axis.node.boot()
         chunk = FREE_RUNNING_CHUNK_TICKS if scale is None else PACED_CHUNK_TICKS
         self._pacer = Pacer(scale, chunk_ticks=chunk)
-        self.sync_timer.catch_up = self._pacer.catch_up
-        self.sync_timer.ticks_due_at = self._pacer.ticks_due_at
-        self.sync_timer.ticks = lambda: self._pacer.ticks
+        for axis in self.axes:
+            axis.node = DriveNode(axis.firmware, axis.node_id, network, axis.param_file)
+            # SYNCs are answered at their tick boundary, and timed
+            axis.node.at_tick_boundary = self._pacer.at_boundary
+            axis.node.pdo.sync_observer = self._sync_answered
+        for axis in self.axes:
+            axis.node.boot()
+        self._own_process = own_process
+        if own_process:
+            for array in self._written_as_it_runs():
+                array.fill(0)
+            gc.collect()
+            gc.freeze()
+            gc.disable()
         self._stop.clear()
         self._thread = threading.Thread(target=self._run, name="drive-firmware", daemon=True)
         self._thread.start()
         return self
+
+    def _sync_answered(self, answer_s: float, ticks_late: int, delivery_s: float | None, late: bool) -> None:
+        self.sync_timer.record(answer_s, ticks_late, delivery_s, late)
+        self._last_sync_answer = time.monotonic()
+        self._housekeeping()
+
+    def _housekeeping(self) -> None:
+        """What the firmware thread does right after a SYNC answer (the next SYNC is a period away), or
+        between chunks when no SYNC comes: the status callback when due, and in its own process
+        (``start(own_process)``) the collector's automatic rule (a young pass per ``gc.get_threshold()[0]``
+        net allocations, an older one per ten younger)."""
+        now = time.monotonic()
+        if self.status_callback is not None and now >= self._status_due:
+            self._status_due = now + STATUS_PERIOD_S
+            try:
+                self.status_callback()
+            except Exception:  # a status line's bug must not stop the drive
+                logger.exception("status callback failed")
+        if not self._own_process:
+            return
+        young, older, oldest = gc.get_count()
+        threshold = gc.get_threshold()
+        if young >= threshold[0]:
+            gc.collect(2 if oldest >= threshold[2] else 1 if older >= threshold[1] else 0)
+
+    def _written_as_it_runs(self) -> list[np.ndarray]:
+        assert self._pacer is not None
+        rings = [
+            a for axis in self.axes for a in (axis.firmware.recorder.samples, axis.firmware.recorder.ticks)
+        ]
+        return rings + [self._pacer._lateness, *self.sync_timer.arrays()]
 
     def _run(self) -> None:
         assert self._pacer is not None
@@ -234,19 +302,78 @@ class EmulatorRack:
                 axis.firmware.run(n)
 
         def serve() -> None:
+            drained = self.network.drained_at if self.network is not None else None
+            if drained is None or time.monotonic() - drained > RECEIVE_STALE_S:
+                # held up (a slow store, a bus that takes no frame): what waited unread is read before the
+                # host watchdogs look, so a host whose heartbeats wait in the queue is not taken for lost
+                self._receive(0.0)
             for axis in self.axes:
                 axis.node.service()
+            if time.monotonic() - self._last_sync_answer > NO_SYNC_S:
+                self._housekeeping()
 
         try:
-            self._pacer.run(step, stop=self._stop, between_chunks=serve)
+            self._pacer.run(step, stop=self._stop, between_chunks=serve, idle=self._receive)
         except BaseException as error:  # noqa: BLE001 - reported by stop(); the drive disables itself
             self.error = error
             for axis in self.axes:
                 axis.firmware.disable()
 
+    def _receive(self, timeout_s: float) -> None:
+        """Wait up to `timeout_s` for frames and hand them to the nodes, until none is waiting, a SYNC asks
+        to be answered, ``RECEIVE_BATCH`` were handled or, waiting (`timeout_s` > 0), the next chunk is due
+        (the firmware thread, between chunks; the frames left wait for the next call). With `timeout_s` 0
+        (free-running, or a pacer behind its schedule) it reads what is waiting, up to the batch.
+
+        One thread receives, runs the ticks and answers: a SYNC is answered as soon as it is read, with no
+        other thread to wake or to wait for (a thread hand-over alone costs 30-60 us here)."""
+        assert self.network is not None and self._pacer is not None
+        bus = self.network.bus
+        listeners = self.network.listeners
+        deadline = time.perf_counter() + timeout_s
+        try:
+            message = bus.recv(timeout_s)
+        except Exception as error:  # noqa: BLE001 - a bus that fails: the drive goes on, as with no frames
+            self._bus_failed(error, timeout_s)
+            return
+        handled = 0
+        network = self.network
+        while message is not None:
+            read = time.perf_counter()
+            # a frame's arrival: its receive timestamp where the interface stamps it on arrival at this
+            # process (the kernel's for SocketCAN; the sender's for the in-process virtual bus), else (the
+            # hub's stamp is upstream) this read; every node takes a SYNC at that one moment
+            delay = delivery_delay(message.timestamp) if self._stamps_arrival else None
+            network.read_at = read - delay if delay is not None else read
+            for listener in listeners:  # canopen's: a handler's exception is logged, not raised
+                listener.on_message_received(message)
+            network.read_at = None
+            handled += 1
+            if handled >= RECEIVE_BATCH or self._pacer.events_pending:
+                return
+            if timeout_s > 0.0 and time.perf_counter() >= deadline:  # the next chunk is due
+                return
+            try:
+                message = bus.recv(0.0)
+            except Exception as error:  # noqa: BLE001
+                self._bus_failed(error, 0.0)
+                return
+        network.drained_at = time.monotonic()  # nothing was waiting: every received frame is handled
+
+    def _bus_failed(self, error: BaseException, timeout_s: float) -> None:
+        if self.bus_error is None:
+            logger.warning("the bus fails to receive (%s): the drive runs on without frames", error)
+        self.bus_error = error
+        time.sleep(timeout_s)
+
     @property
     def pacing_stats(self) -> PacingStats | None:
         return self._pacer.stats() if self._pacer is not None else None
+
+    @property
+    def overruns(self) -> tuple[int, int]:
+        """(late chunks, chunks) so far, without the lateness percentiles of ``pacing_stats``."""
+        return (self._pacer.overruns, self._pacer.chunks) if self._pacer is not None else (0, 0)
 
     def report(self) -> dict:
         """What the rack achieved, as plain JSON values: ``pacing`` (``PacingStats.as_dict``), ``sync``
@@ -280,16 +407,10 @@ class EmulatorRack:
         if self._thread is not None:
             self._thread.join(timeout=10)
             self._thread = None
-        if self.network is not None:
-            for callback in (self.sync_timer.arrived, self.sync_timer.answered):
-                with contextlib.suppress(KeyError, ValueError):
-                    self.network.unsubscribe(SYNC_COB_ID, callback)
+        if self._own_process:
+            gc.enable()
         for axis in self.axes:
             if axis.node is not None:
                 axis.node.shutdown()
                 axis.node = None
-        if self.network is not None and self.network.notifier is not None:
-            # the bus belongs to the caller: not shut down here. Wait for the receive thread to end, so
-            # that it is not inside recv() when the caller shuts the bus down
-            self.network.notifier.stop(10 * DriveNetwork.NOTIFIER_CYCLE)
-        self.network = None
+        self.network = None  # the bus belongs to the caller: not shut down here

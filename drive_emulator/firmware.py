@@ -18,6 +18,16 @@ feedforward is the segment's slope, its acceleration feedforward the change of s
 segment divided by the period, held over the segment (for targets sampled from a smooth trajectory: its
 velocity and acceleration, one period late, like the demand itself).
 
+Fault reaction (CiA 402 0x605E, ``limits.fault_reaction``): a supervision fault (travel window,
+following error, host heartbeat lost: ``bus.BRAKING_FAULTS``) while the power stage is on latches at once
+(the ``fault`` event, the node's EMCY) and, unless the option is ``coast``, the compiled loop brakes the
+motor with the velocity loop on the slow-down (``profile.deceleration``) or quick-stop ramp
+(``profile.quick_stop_deceleration``) to standstill, state ``fault_reaction``; then it switches the power
+stage off (state ``fault``, the ``fault_reaction_end`` event), early (the motor coasts) when the motor
+leaves the ramp's envelope or 2 s after the fault (``kernel``). The other faults, also one during the
+reaction, switch it off at once. The reaction runs in the loop's ticks, in drive time, whatever the host
+does; enabling and clearing the faults are refused while it runs, and ``disable`` does not cut it short.
+
 ``run(n)`` advances the fixed steps; every public method holds one lock, so a CAN node or a pacing
 thread may call in from other threads and always lands between two velocity ticks.
 """
@@ -133,9 +143,10 @@ class DriveStatus:
     Attributes
     ----------
     state : str
-        ``disabled``, ``enabled`` or ``fault``.
+        ``disabled``, ``enabled``, ``fault`` or ``fault_reaction`` (a fault is latched and the drive
+        brakes to standstill before it switches the power stage off and goes to ``fault``).
     faults : tuple of str
-        Latched faults (empty unless state is ``fault``).
+        Latched faults (empty unless state is ``fault`` or ``fault_reaction``).
     fault_bits : int
     tick : int
         Velocity ticks since start; ``time_s = tick * Ts_v``.
@@ -192,7 +203,9 @@ class DriveStatus:
 
 
 EventListener = Callable[[str, DriveStatus], None]
-"""Called with ``"fault"`` or ``"excitation_end"`` and the status right after the tick that caused it."""
+"""Called with ``"fault"`` (a fault bit latched), ``"fault_reaction_end"`` (the reaction's ramp ended: the
+power stage is off, state ``fault``) or ``"excitation_end"`` and the status right after the tick that
+caused it."""
 
 
 class Firmware:
@@ -317,6 +330,7 @@ class Firmware:
         cfg[k.CFG_FE_TICKS] = round(float(p.get("position_loop.following_error_time_s")) / TS_V)
         cfg[k.CFG_POSITION_WINDOW] = p.get("position_loop.position_window")
         cfg[k.CFG_TRAVEL_HALF] = p.get("limits.travel_window")
+        cfg[k.CFG_FAULT_DECEL] = self._fault_reaction_deceleration()
         cfg[k.CFG_V_CMD] = float(np.clip(self._velocity_command, -cfg[k.CFG_V_LIMIT], cfg[k.CFG_V_LIMIT]))
         for slot in range(N_FILTER_SLOTS):
             new = discrete_coefficients(p.filter_spec(slot + 1), TS_V)
@@ -325,6 +339,15 @@ class Firmware:
                     self._fstate[slot] = 0.0  # an inactive slot holds no memory
                 self._coef[slot] = new
         self._applied_revision = p.revision
+
+    def _fault_reaction_deceleration(self) -> float:
+        """The fault reaction's ramp, rad/s^2 (0: coast) for ``limits.fault_reaction``."""
+        option = self.params.get("limits.fault_reaction")
+        if option == "slow_down_ramp":
+            return float(self.params.get("profile.deceleration"))
+        if option == "quick_stop_ramp":
+            return float(self.params.get("profile.quick_stop_deceleration"))
+        return 0.0
 
     def excitation_spec(self) -> ExcitationSpec:
         """The excitation the present parameters describe (validated when the excitation starts)."""
@@ -352,10 +375,10 @@ class Firmware:
 
     # ------------------------------------------------------------------ command
     def enable(self) -> None:
-        """Switch the power stage on. Refused while a fault is latched."""
+        """Switch the power stage on. Refused while a fault is latched (also during its reaction)."""
         with self._lock:
             state = int(self._si[k.SI_STATE])
-            if state == bus.STATE_FAULT:
+            if state in (bus.STATE_FAULT, bus.STATE_FAULT_REACTION):
                 raise CommandError(
                     f"cannot enable: fault latched ({', '.join(self._fault_names())}); clear it first"
                 )
@@ -365,7 +388,8 @@ class Firmware:
                 self._si[k.SI_STATE] = bus.STATE_ENABLED
 
     def disable(self) -> None:
-        """Switch the power stage off (the motor coasts), stop any excitation, clear the load torque."""
+        """Switch the power stage off (the motor coasts), stop any excitation, clear the load torque. A
+        running fault reaction goes on to standstill (like the controlword, this does not cut it short)."""
         with self._lock:
             self._stop_excitation(bus.EXC_END_STOPPED)
             self._cfg[k.CFG_LOAD_TORQUE] = 0.0
@@ -375,8 +399,19 @@ class Firmware:
                 self._drop_demand()
 
     def clear_faults(self) -> None:
-        """Reset latched faults; the drive comes back disabled (a fault still present trips again)."""
+        """Reset latched faults; the drive comes back disabled (a fault still present trips again).
+
+        Raises
+        ------
+        CommandError
+            While the fault reaction brakes the motor (state ``fault_reaction``): nothing changes.
+        """
         with self._lock:
+            if self._si[k.SI_STATE] == bus.STATE_FAULT_REACTION:
+                raise CommandError(
+                    f"cannot clear the faults ({', '.join(self._fault_names())}): the fault reaction is "
+                    "braking the motor; clear them once the state is fault"
+                )
             if self._si[k.SI_STATE] == bus.STATE_FAULT:
                 self._si[k.SI_STATE] = bus.STATE_DISABLED
             self._si[k.SI_FAULTS] = 0
@@ -384,16 +419,19 @@ class Firmware:
             self._si[k.SI_FE_RUN] = 0
 
     def raise_fault(self, fault_bit: int) -> None:
-        """Latch a fault from outside the loop (the CAN node's host-heartbeat watchdog)."""
+        """Latch a fault from outside the loop (the CAN node's host-heartbeat watchdog), as the loop
+        latches its own: a supervision fault of an enabled drive starts the fault reaction from the last
+        velocity estimate, any other switches the power stage off at once."""
         with self._lock:
             if fault_bit not in bus.FAULT_NAMES:
                 raise ValueError(f"unknown fault bit {fault_bit} (known: {sorted(bus.FAULT_NAMES)})")
             was_exciting = self.exciting
             self._stop_excitation(bus.EXC_END_STOPPED)
-            self._si[k.SI_STATE] = bus.STATE_FAULT
-            self._si[k.SI_FAULTS] |= fault_bit
-            self._cfg[k.CFG_LOAD_TORQUE] = 0.0
-            self._reset_controllers()
+            last = (int(self._si[k.SI_REC_POS]) - 1) % self.recorder.capacity
+            velocity = float(self.recorder.samples[last, k.REC_V]) if self._si[k.SI_REC_POS] > 0 else 0.0
+            k.latch_fault(fault_bit, velocity, self._si, self._s, self._x, self._fstate, self._cfg)
+            if self._si[k.SI_STATE] == bus.STATE_FAULT:
+                self._reset_controllers()
             self._drop_demand()
         self._notify("fault")
         if was_exciting:
@@ -776,7 +814,7 @@ class Firmware:
                     "(the motor's peak torque kt * i_max)",
                     None if not math.isfinite(torque) else torque > 0.0,
                 )
-            if torque != 0.0 and self._si[k.SI_STATE] == bus.STATE_FAULT:
+            if torque != 0.0 and self._si[k.SI_STATE] in (bus.STATE_FAULT, bus.STATE_FAULT_REACTION):
                 raise CommandError(
                     f"cannot apply a load torque: fault latched ({', '.join(self._fault_names())}); "
                     "clear it first"
@@ -888,13 +926,16 @@ class Firmware:
         before the drive goes on the bus, so that no CAN request waits for the compiler."""
         with self._lock:
             self._run_kernel(0)
+            # the host watchdog latches its fault through the compiled latch_fault: on scratch copies
+            scratch = (self._si.copy(), self._s.copy(), self._x.copy(), self._fstate.copy(), self._cfg.copy())
+            k.latch_fault(bus.FAULT_HOST_HEARTBEAT, 0.0, *scratch)
 
     def run(self, n_ticks: int) -> None:
         """Advance the firmware by `n_ticks` velocity ticks (n_ticks * Ts_v of drive time)."""
         remaining = int(n_ticks)
         while remaining > 0:
             with self._lock:
-                before = (int(self._si[k.SI_STATE]), int(self._si[k.SI_EXC_ON]))
+                before = (int(self._si[k.SI_STATE]), int(self._si[k.SI_EXC_ON]), int(self._si[k.SI_FAULTS]))
                 chunk = self._fill_trajectory(remaining)
                 done = self._run_kernel(chunk)
                 event = self._si[k.SI_EVENTS] != 0
@@ -902,8 +943,10 @@ class Firmware:
                     self._drop_demand()
             remaining -= done
             if event:
-                if before[0] != bus.STATE_FAULT and self._si[k.SI_STATE] == bus.STATE_FAULT:
+                if int(self._si[k.SI_FAULTS]) & ~before[2]:
                     self._notify("fault")
+                elif before[0] == bus.STATE_FAULT_REACTION and self._si[k.SI_STATE] == bus.STATE_FAULT:
+                    self._notify("fault_reaction_end")
                 if before[1] and not self._si[k.SI_EXC_ON]:
                     self._notify("excitation_end")
 

@@ -9,6 +9,17 @@ It is compiled by numba (plain Python reaches about 1x real time, the benchmark 
 lives in arrays owned by ``firmware.Firmware``; the slots of the small state and configuration vectors
 are named by the constants below. The function returns early after a tick in which an event happened
 (fault, end of excitation) so that the caller can react between ticks.
+
+Fault reaction (CiA 402, 0x605E): a supervision fault (``bus.BRAKING_FAULTS``) latched while the power
+stage is on, with a ramp deceleration configured (``CFG_FAULT_DECEL`` > 0), puts the drive in
+``STATE_FAULT_REACTION``: the velocity loop follows a ramp from the velocity estimate of the fault's tick
+to 0 (no jerk limit, the position loop off), the drive holds standstill for ``STANDSTILL_TICKS`` (or
+``REACTION_TIMEOUT_TICKS`` after the ramp ended), then the power stage turns off (``STATE_FAULT``). Every
+other fault, also one during the reaction, turns it off at once. The braking is supervised (as a drive's
+safe stop 1 with ramp monitoring): |v| above the envelope (the ramp's |w_ramp| of
+``RAMP_MONITOR_DELAY_TICKS`` earlier, plus a tolerance) for ``RAMP_DEVIATION_TICKS`` ticks more than
+within it (an up/down count: an oscillation that crosses zero trips it too), or ``REACTION_MAX_TICKS``
+since the fault, turns the power stage off at once (the motor coasts).
 """
 
 from __future__ import annotations
@@ -19,6 +30,7 @@ import numba
 import numpy as np
 
 from .contract.bus import (
+    BRAKING_FAULTS,
     EXC_END_COMPLETE,
     EXC_END_DURATION,
     EXC_END_LIMIT,
@@ -30,6 +42,7 @@ from .contract.bus import (
     FAULT_TRAVEL_WINDOW,
     STATE_ENABLED,
     STATE_FAULT,
+    STATE_FAULT_REACTION,
 )
 from .contract.timing import STEPS_PER_TICK, TS_V
 
@@ -70,7 +83,8 @@ CFG_TRAVEL_HALF = 27  # travel window half width, rad (0 = off)
 CFG_TRAVEL_CENTER = 28  # rad
 CFG_TRAVEL_ARMED = 29  # 1 while the travel window is armed
 CFG_EXC_AT_POSITION = 30  # 1: the excitation is added to the position demand (position mode)
-N_CFG = 31
+CFG_FAULT_DECEL = 31  # fault reaction ramp, rad/s^2 (0: a supervision fault coasts like every other)
+N_CFG = 32
 
 # control modes (CFG_MODE)
 MODE_VELOCITY = 0  # r = the velocity command CFG_V_CMD (as before the position loop existed)
@@ -86,7 +100,10 @@ S_I_REF = 4  # current reference in force (computed one tick earlier), A
 S_THETA_REF = 5  # position demand of the last tick (without the excitation), rad
 S_W_REF = 6  # demand velocity, rad/s
 S_A_REF = 7  # demand acceleration, rad/s^2
-N_S = 8
+S_REACTION_W = 8  # fault reaction: the ramp's velocity command, rad/s
+S_REACTION_DECEL = 9  # fault reaction: its deceleration, taken when the reaction started, rad/s^2
+S_REACTION_V0 = 10  # fault reaction: |the ramp's start velocity|, rad/s
+N_S = 11
 
 # integer state vector
 SI_TICK = 0  # velocity ticks since start
@@ -102,7 +119,22 @@ SI_TRAJ_K = 9  # next sample of the trajectory buffer
 SI_TRAJ_N = 10  # valid samples in the trajectory buffer
 SI_FE_RUN = 11  # consecutive ticks with |following error| over the window
 SI_PW_RUN = 12  # consecutive ticks with |following error| within the position window
-N_SI = 13
+SI_REACTION_RUN = 13  # fault reaction: ticks since the ramp reached 0
+SI_STANDSTILL_RUN = 14  # fault reaction: consecutive ticks at standstill since the ramp reached 0
+SI_REACTION_TICKS = 15  # fault reaction: ticks since it started
+SI_DEVIATION_RUN = 16  # fault reaction: ticks with |v| outside the ramp's envelope less those within, >= 0
+N_SI = 17
+
+# fault reaction end: standstill held this long, or at the latest this long after the ramp reached 0
+STANDSTILL_RAD_S = 0.5  # |velocity estimate| below this is standstill (~5 rpm)
+STANDSTILL_TICKS = 40  # 10 ms: a velocity crossing zero in an oscillation is not standstill
+REACTION_TIMEOUT_TICKS = 4000  # 1 s: a motor the loop cannot stop (driven by its load) is let go
+# brake supervision: a motor that does not follow the ramp (unstable loop, load driving it) is let go
+RAMP_TOLERANCE_FRACTION = 0.1  # of |the ramp's start velocity| ...
+RAMP_TOLERANCE_MIN_RAD_S = 2.0  # ... but at least this (a small overshoot at the ramp's end is no fault)
+RAMP_MONITOR_DELAY_TICKS = 80  # 20 ms: the envelope trails the ramp; a P(I) loop lags by tau = J / (Kp kt)
+RAMP_DEVIATION_TICKS = 20  # 5 ms net outside the envelope: longer than one overshoot at the ramp's end
+REACTION_MAX_TICKS = 8000  # 2 s from the fault's tick: the whole reaction, whatever the ramp
 
 # recorder channels
 REC_R = 0  # velocity command incl. excitation and offset, rad/s
@@ -158,24 +190,46 @@ def _chain_advance(x: float, coef: np.ndarray, fstate: np.ndarray) -> float:
 
 
 @numba.njit(cache=True)
-def _fault(
-    code: int, si: np.ndarray, s: np.ndarray, x: np.ndarray, fstate: np.ndarray, cfg: np.ndarray
-) -> None:
-    """Latch a fault: the power stage turns off at once, the excitation stops and the diagnostic load
-    torque is cleared (it must not keep pushing a machine that has lost its control)."""
+def _power_off(si: np.ndarray, s: np.ndarray, x: np.ndarray, fstate: np.ndarray) -> None:
+    """State fault with the power stage off: the controllers forget, no current flows."""
     si[SI_STATE] = STATE_FAULT
-    si[SI_FAULTS] |= code
-    if si[SI_EXC_ON] != 0:
-        si[SI_EXC_ON] = 0
-        si[SI_EXC_END] = EXC_END_STOPPED
-    si[SI_EVENTS] = 1
     s[S_V_SUM] = 0.0
     s[S_I_SUM] = 0.0
     s[S_U_PREV] = 0.0
     s[S_I_REF] = 0.0
     fstate[:, :] = 0.0
     x[0] = 0.0
+
+
+@numba.njit(cache=True)
+def latch_fault(
+    code: int, v: float, si: np.ndarray, s: np.ndarray, x: np.ndarray, fstate: np.ndarray, cfg: np.ndarray
+) -> None:
+    """Latch fault `code` (`v`: the velocity estimate, rad/s): the excitation stops and the diagnostic
+    load torque is cleared (it must not keep pushing a machine that has lost its control). A supervision
+    fault with the power stage on and a reaction ramp configured starts the fault reaction from `v` (one
+    during the reaction lets it go on); any other turns the power stage off at once."""
+    state = si[SI_STATE]
+    si[SI_FAULTS] |= code
+    if si[SI_EXC_ON] != 0:
+        si[SI_EXC_ON] = 0
+        si[SI_EXC_END] = EXC_END_STOPPED
+    si[SI_EVENTS] = 1
     cfg[CFG_LOAD_TORQUE] = 0.0
+    brakes = (code & BRAKING_FAULTS) != 0 and cfg[CFG_FAULT_DECEL] > 0.0
+    if brakes and state == STATE_FAULT_REACTION:
+        return
+    if brakes and state == STATE_ENABLED:
+        si[SI_STATE] = STATE_FAULT_REACTION
+        s[S_REACTION_W] = min(max(v, -cfg[CFG_V_LIMIT]), cfg[CFG_V_LIMIT])
+        s[S_REACTION_DECEL] = cfg[CFG_FAULT_DECEL]
+        s[S_REACTION_V0] = abs(s[S_REACTION_W])
+        si[SI_REACTION_RUN] = 0
+        si[SI_STANDSTILL_RUN] = 0
+        si[SI_REACTION_TICKS] = 0
+        si[SI_DEVIATION_RUN] = 0
+        return
+    _power_off(si, s, x, fstate)
 
 
 @numba.njit(cache=True, nogil=True)  # nogil: the CAN threads keep running meanwhile
@@ -233,6 +287,7 @@ def run_ticks(
     done = 0
     while done < n_ticks:
         enabled = si[SI_STATE] == STATE_ENABLED
+        reacting = si[SI_STATE] == STATE_FAULT_REACTION
         # --- velocity tick: encoder, backward difference, error
         counts = np.floor(x[1] * cfg[CFG_COUNTS_PER_RAD])
         v = (counts - s[S_COUNTS_PREV]) * rad_per_count / TS_V
@@ -267,7 +322,19 @@ def run_ticks(
         mode = cfg[CFG_MODE]
         theta_q = counts * rad_per_count
         i_ff = 0.0
-        if mode == MODE_VELOCITY:
+        if reacting:
+            # --- fault reaction: the velocity command ramps to 0; the position demand follows the motor
+            w_before = s[S_REACTION_W]
+            step = s[S_REACTION_DECEL] * TS_V
+            w_ramp = 0.0 if abs(w_before) <= step else w_before - math.copysign(step, w_before)
+            s[S_REACTION_W] = w_ramp
+            r = w_ramp
+            i_ff = cfg[CFG_KFF_A_GAIN] * (w_ramp - w_before) / TS_V
+            theta_ref = theta_q
+            s[S_THETA_REF] = theta_q
+            s[S_W_REF] = 0.0
+            s[S_A_REF] = 0.0
+        elif mode == MODE_VELOCITY:
             r = cfg[CFG_V_CMD] + offset + (0.0 if at_current else exc)
             theta_ref = theta_q
         else:
@@ -309,18 +376,18 @@ def run_ticks(
         e = r - v
         i_cmd = 0.0
         clamped = False
-        if enabled:
+        if enabled or reacting:
             # --- PI with anti-windup: the error is not summed while it drives the output into the clamp;
             # the current feedforward joins after the filter chain (it shapes the feedback loop only)
             v_sum = s[S_V_SUM] + e if cfg[CFG_KI] > 0.0 else 0.0
             y = _chain_output(cfg[CFG_KP] * (e + cfg[CFG_KI] * v_sum), coef, fstate)
-            if mode != MODE_VELOCITY:
+            if mode != MODE_VELOCITY or reacting:
                 y += i_ff
             if cfg[CFG_KI] > 0.0 and abs(y) > i_max and (y > 0.0) == (e > 0.0):
                 v_sum = s[S_V_SUM]
             s[S_V_SUM] = v_sum
             y = _chain_advance(cfg[CFG_KP] * (e + cfg[CFG_KI] * v_sum), coef, fstate)
-            if mode != MODE_VELOCITY:
+            if mode != MODE_VELOCITY or reacting:
                 y += i_ff
             clamped = abs(y) > i_max
             i_cmd = min(max(y, -i_max), i_max)
@@ -339,28 +406,50 @@ def run_ticks(
         rec[pos, REC_THETA] = theta_q
         rec[pos, REC_EXC] = exc
         rec[pos, REC_THETA_REF] = theta_ref
-        rec[pos, REC_W_REF] = s[S_W_REF] if mode != MODE_VELOCITY else 0.0
+        if reacting:
+            rec[pos, REC_W_REF] = s[S_REACTION_W]
+        else:
+            rec[pos, REC_W_REF] = s[S_W_REF] if mode != MODE_VELOCITY else 0.0
         rec_tick[pos] = si[SI_TICK]
         si[SI_REC_POS] += 1
         # --- protection
         if si[SI_STATE] != STATE_FAULT and abs(v) > cfg[CFG_OVERSPEED]:
-            _fault(FAULT_OVERSPEED, si, s, x, fstate, cfg)
+            latch_fault(FAULT_OVERSPEED, v, si, s, x, fstate, cfg)
         elif enabled:
             if si[SI_CLAMP_RUN] > cfg[CFG_CLAMP_TICKS]:
-                _fault(FAULT_CURRENT_CLAMP, si, s, x, fstate, cfg)
+                latch_fault(FAULT_CURRENT_CLAMP, v, si, s, x, fstate, cfg)
             elif mode == MODE_POSITION and si[SI_FE_RUN] > cfg[CFG_FE_TICKS]:
-                _fault(FAULT_FOLLOWING_ERROR, si, s, x, fstate, cfg)
+                latch_fault(FAULT_FOLLOWING_ERROR, v, si, s, x, fstate, cfg)
             elif (
                 cfg[CFG_TRAVEL_ARMED] != 0.0
                 and cfg[CFG_TRAVEL_HALF] > 0.0
                 and abs(theta_q - cfg[CFG_TRAVEL_CENTER]) > cfg[CFG_TRAVEL_HALF]
             ):
-                _fault(FAULT_TRAVEL_WINDOW, si, s, x, fstate, cfg)
+                latch_fault(FAULT_TRAVEL_WINDOW, v, si, s, x, fstate, cfg)
             elif si[SI_EXC_ON] != 0 and (abs(v) > cfg[CFG_V_LIMIT] or clamped):
                 si[SI_EXC_ON] = 0
                 si[SI_EXC_END] = EXC_END_LIMIT
                 si[SI_EVENTS] = 1
-        powered = si[SI_STATE] == STATE_ENABLED
+        elif reacting:
+            # braking with the current at its limit is what the reaction is for: no clamp-time fault.
+            # It ends at standstill, or coasting when the motor leaves the ramp's envelope or time is up.
+            si[SI_REACTION_TICKS] += 1
+            v0 = s[S_REACTION_V0]
+            late = max(si[SI_REACTION_TICKS] - RAMP_MONITOR_DELAY_TICKS, 0)
+            envelope = max(v0 - s[S_REACTION_DECEL] * TS_V * late, 0.0)
+            envelope += max(RAMP_TOLERANCE_FRACTION * v0, RAMP_TOLERANCE_MIN_RAD_S)
+            outside = abs(v) > envelope
+            si[SI_DEVIATION_RUN] = si[SI_DEVIATION_RUN] + 1 if outside else max(si[SI_DEVIATION_RUN] - 1, 0)
+            ends = si[SI_DEVIATION_RUN] >= RAMP_DEVIATION_TICKS or si[SI_REACTION_TICKS] >= REACTION_MAX_TICKS
+            if s[S_REACTION_W] == 0.0:
+                si[SI_REACTION_RUN] += 1
+                si[SI_STANDSTILL_RUN] = si[SI_STANDSTILL_RUN] + 1 if abs(v) < STANDSTILL_RAD_S else 0
+                ends = ends or si[SI_STANDSTILL_RUN] >= STANDSTILL_TICKS
+                ends = ends or si[SI_REACTION_RUN] >= REACTION_TIMEOUT_TICKS
+            if ends:
+                _power_off(si, s, x, fstate)
+                si[SI_EVENTS] = 1
+        powered = si[SI_STATE] == STATE_ENABLED or si[SI_STATE] == STATE_FAULT_REACTION
         if not powered:
             i_cmd = 0.0
         # --- four current-loop steps with the reference computed one tick earlier
@@ -433,7 +522,7 @@ def run_ticks(
         if not finite:
             # the state cannot be continued: latch the fault and restart the plant at rest
             if si[SI_STATE] != STATE_FAULT:
-                _fault(FAULT_BAD_STATE, si, s, x, fstate, cfg)
+                latch_fault(FAULT_BAD_STATE, v, si, s, x, fstate, cfg)
             x[:] = 0.0
             s[S_COUNTS_PREV] = 0.0
         si[SI_TICK] += 1

@@ -15,8 +15,9 @@ module adds what a servo drive does on top:
   SDO requests are not answered (CiA 301);
 - a heartbeat consumer (0x1016) for the commissioning host, on exactly 0x700 + producer with one data
   byte: when its heartbeat stops, the drive stops the stream, and if it is enabled, exciting or in a
-  commissioning session, it stops the excitation, restores the session's snapshot, disables and
-  latches the fault ``host_heartbeat_lost`` (EMCY 0x8130); the diagnostic load torque (0x2140) is
+  commissioning session, it stops the excitation, restores the session's snapshot and latches the
+  fault ``host_heartbeat_lost`` (EMCY 0x8130), which brakes to standstill before it disables (the fault
+  reaction, 0x605E: FAULT REACTION ACTIVE, then FAULT); the diagnostic load torque (0x2140) is
   cleared in any state;
 - the commissioning session (0x2100): open (only with the watchdog armed, and not while one is open)
   snapshots the tunable parameters and makes the 0x1016 producer its owner (sub 3), who alone the
@@ -31,8 +32,9 @@ module adds what a servo drive does on top:
   bus stays unusable for ``BUS_UNUSABLE_S``;
 - store (0x1010 "save") and restore defaults (0x1011 "load") to a parameter file, written atomically.
 
-Received frames are handled on python-can's notifier thread; they reach the firmware through its lock,
-that is between two velocity ticks. ``service()`` is called by the firmware thread between chunks.
+In a rack (``emulator.EmulatorRack``) the firmware thread itself receives and handles the frames between
+chunks and calls ``service()``; a node on a network with python-can's notifier thread (tests) handles them
+there, and they reach the firmware through its lock, that is between two velocity ticks.
 """
 
 from __future__ import annotations
@@ -88,6 +90,7 @@ from .object_dictionary import (
     parameter_addresses,
     shortest_real32,
 )
+from .pacing import BoundaryAction
 from .params import (
     DeviceStateError,
     ParameterError,
@@ -173,6 +176,14 @@ class DriveNetwork(canopen.Network):
         self.bitrate = float(bitrate)
         self.counters = SendCounters()
         """Frames of canopen's services (SDO answers, EMCY, boot-up); the nodes count their own."""
+        # re-entrant: a node's service holds it from collecting its frames to sending them (``service``)
+        self.send_lock = threading.RLock()
+        self.drained_at: float | None = None
+        """``time.monotonic`` of the rack's last read that found no frame waiting (None: none yet, or a
+        notifier thread reads as frames come): a held-up rack reads what waits before its CAN service."""
+        self.read_at: float | None = None
+        """``time.perf_counter`` when the frame being handled was read, set by the rack's receiver for each
+        frame: every node takes a SYNC at the same moment (None: the handler's own moment)."""
         self._bus_free_at = 0.0
         self._unusable = False
 
@@ -398,8 +409,12 @@ class DriveNode:
         self.modes = cia402.ModeControl(firmware)
         self._profile_type = 0  # 0x6086 as written (0 trapezoid, 3 jerk-limited) and 0x60A4 sub 1, rad/s^3
         self._jerk = 0.0
+        self.at_tick_boundary: Callable[[float, BoundaryAction, float], bool] | None = None
+        """The drive's clock (``Pacer.at_boundary``, set by the rack): runs a SYNC's answer in the firmware
+        thread at the tick boundary that followed the SYNC's arrival. None: answered on arrival."""
         self._sdo_writing = False  # inside an SDO download (a refusal is an abort, not an EMCY)
         self._error_code = 0
+        self._emcy_fault_bits = 0  # the latched faults already announced by EMCY (one EMCY per fault)
         self._last_error = ""
         self._params_at = {
             (address.index, address.subindex): firmware.params.spec(name)
@@ -629,6 +644,11 @@ class DriveNode:
             bus.PROFILE_DECELERATION: acceleration,
             bus.QUICK_STOP_DECELERATION: acceleration,
         }
+        reaction = fw.params.spec(bus.FAULT_REACTION_OPTION_CODE.parameter)  # 0x605E: the choice's position
+        rows[bus.FAULT_REACTION_OPTION_CODE] = (
+            lambda x: reaction.choices.index(x),
+            lambda raw: decode_value(reaction, raw),
+        )
         for address, (to_bus, from_bus) in rows.items():
             name = address.parameter
             r[address.key] = lambda name=name, to_bus=to_bus: to_bus(fw.get(name))
@@ -674,10 +694,19 @@ class DriveNode:
 
     def statusword(self) -> int:
         status = self.firmware.status()
+        self._sync_fault_reaction_end(status)
         reached, limit, bits = self.modes.status_bits(status, self._operation_enabled)
         return self.cia.statusword(internal_limit=limit, target_reached=reached, mode_bits=bits)
 
+    def _sync_fault_reaction_end(self, status: DriveStatus) -> None:
+        """FAULT REACTION ACTIVE -> FAULT once the firmware has switched off, also before its
+        ``fault_reaction_end`` event (the firmware thread's, sent after the tick) has arrived: a master
+        that read the end in 0x2130 and resets at once is not ignored."""
+        if self.cia.state == bus.FAULT_REACTION_ACTIVE and status.state == "fault":
+            self.cia.fault()
+
     def _write_controlword(self, raw: object) -> None:
+        self._sync_fault_reaction_end(self.firmware.status())
         was_powered = self.cia.powered
         old, old_state = self.cia.controlword, self.cia.state
         self.cia.controlword_written(int(raw))
@@ -685,6 +714,7 @@ class DriveNode:
             self.cia.fault_reset_requested = False
             self.firmware.clear_faults()
             self._error_code = 0
+            self._emcy_fault_bits = 0
             with contextlib.suppress(can.CanError):
                 self.local.emcy.reset(0)
         if self.cia.powered and not was_powered:
@@ -761,12 +791,19 @@ class DriveNode:
         return register
 
     def _on_firmware_event(self, event: str, status: DriveStatus) -> None:
+        if event == "fault_reaction_end":
+            with self._lock:
+                self.cia.fault()  # FAULT REACTION ACTIVE -> FAULT: the power stage is off
         if event == "fault":
             with self._lock:
-                self.cia.fault()
+                self.cia.fault(reacting=status.state == "fault_reaction")
+                # a fault during the fault reaction adds a bit: only the new one is announced (and is
+                # 0x603F); the fault reset (controlword) starts over
+                new_bits = status.fault_bits & ~self._emcy_fault_bits
+                self._emcy_fault_bits |= status.fault_bits
             register = self._error_register()
             for bit, (code, _) in EMCY_CODES.items():
-                if status.fault_bits & bit:
+                if new_bits & bit:
                     self._error_code = code
                     payload = struct.pack("<BI", status.fault_bits & 0xFF, status.tick & 0xFFFFFFFF)
                     with contextlib.suppress(can.CanError):  # an unusable bus: counted in network.counters
@@ -1106,14 +1143,22 @@ class DriveNode:
         now = time.monotonic()
         self._check_host_heartbeat(now)
         self._service_modes()
-        # under the node's lock: the host's SDO write that disables the stream is answered only after
-        # the frames already collected went out, so no stream frame follows that answer
+        # the frames are collected under the node's lock and the bus's send lock is taken before that is
+        # released: the host's SDO write that disables the stream is answered only after the frames already
+        # collected went out (no stream frame follows that answer), while a SYNC, an RPDO or an SDO request
+        # need not wait for the sending, only the SYNC's own TPDOs for the bus
+        send_lock = self.network.send_lock
         with self._lock:
             messages = self._collect_messages()
             if self.local.nmt.heartbeat_due(now):
                 messages.append(self._heartbeat())
-            if messages:
-                self.network.transmit(messages, self.counters)
+            if not messages:
+                return
+            send_lock.acquire()
+        try:
+            self.network.transmit(messages, self.counters)
+        finally:
+            send_lock.release()
 
     def _collect_messages(self) -> list[can.Message]:
         signals, self._cursor, lost = self.firmware.recorder.read_since(self._cursor)

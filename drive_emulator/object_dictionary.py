@@ -22,6 +22,8 @@ Standard objects (CiA 301 communication profile, CiA 402 drive profile)::
     0x603F       error code             UNSIGNED16 ro
     0x6040       controlword            UNSIGNED16 rw
     0x6041       statusword             UNSIGNED16 ro
+    0x605E       fault reaction option  INTEGER16  rw  limits.fault_reaction: 0 coast, 1 slow-down ramp
+                                                           (0x6084), 2 quick-stop ramp (0x6085, default)
     0x6060       modes of operation     INTEGER8   rw  1 pp, 3 pv (default), 8 csp, 9 csv; else 0x06090030
     0x6061       modes display          INTEGER8   ro  the active mode
     0x6062       position demand        INTEGER32  ro  inc      the position loop's set-point
@@ -57,8 +59,8 @@ Units (CiA 402 factor group: 0x608F, 0x6096, 0x6097): inc = one encoder incremen
 revolution (2 pi / 2^20 rad), whatever the plant's encoder resolution; vel = one increment per 250 us
 (S300 convention: 2 pi / 2^20 / 250e-6 rad/s, about 0.024 rad/s, = 4000 inc/s); acc = one vel per
 second (about 0.024 rad/s^2); ms and mA as named. 0x60A9 (SI unit velocity) is not given: the bus unit
-is not an SI unit times a power of ten. Every 0x60xx object but 0x6075, 0x6076, 0x608F, 0x6096, 0x6097
-and 0x6502 is PDO-mappable.
+is not an SI unit times a power of ten. Every 0x60xx object but 0x605E, 0x6075, 0x6076, 0x608F, 0x6096,
+0x6097 and 0x6502 is PDO-mappable.
 
 Manufacturer objects generated from the parameter table: one RECORD per parameter group (the part of
 the name before the first dot, see ``GROUP_INDEX``), sub0 = highest subindex (UNSIGNED8 const), the
@@ -384,10 +386,23 @@ def _cia402_objects(table: Iterable[ParameterSpec], plant: Plant) -> dict[int, _
     modes |= {MODE_CYCLIC_SYNC_POSITION: "csp", MODE_CYCLIC_SYNC_VELOCITY: "csv"}
     mode_text = ", ".join(f"{code} = {name}" for code, name in modes.items())
     jerk = _row_default(table, "profile.jerk")
+    reaction = next(spec for spec in table if spec.name == "limits.fault_reaction")
     return {
         0x603F: _Entry("Error code", dt.UNSIGNED16, "ro", 0, "last error code (CiA 402)", pdo=True),
         0x6040: _Entry("Controlword", u16, "rw", 0, "CiA 402 controlword", pdo=True),
         0x6041: _Entry("Statusword", u16, "ro", 0, "CiA 402 statusword", pdo=True),
+        0x605E: _Entry(
+            "Fault reaction option code",
+            i16,
+            "rw",
+            reaction.choices.index(reaction.default),
+            "reaction to a supervision fault (travel window, following error, host heartbeat lost): "
+            "0 = disable drive (coast), 1 = slow down on 0x6084, 2 = slow down on 0x6085, then disable. "
+            "Another value is refused with abort 0x06090030",
+            minimum=0,
+            maximum=len(reaction.choices) - 1,
+            values=dict(enumerate(reaction.choices)),
+        ),
         0x6060: _Entry(
             "Modes of operation",
             i8,

@@ -15,6 +15,8 @@ due start of its next chunk.
 
 from __future__ import annotations
 
+import collections
+import logging
 import math
 import threading
 import time
@@ -25,14 +27,19 @@ import numpy as np
 
 from .contract.timing import TS_V
 
+logger = logging.getLogger(__name__)
+
+BoundaryAction = Callable[[int, float], None]
+"""What `Pacer.at_boundary` runs: ``action(due_tick, next_boundary_wall_s)``."""
+
 LATENESS_SAMPLES = 1 << 20  # chunks whose lateness is kept (at 1 ms chunks: 17 minutes)
 MAX_CATCH_UP_CHUNKS = 1
 """Most chunks a late pacer runs as one step. One: the CAN service (SDO answers, stream frames, heartbeat)
 runs between every two chunks. Under QEMU's emulated CPU, 25-chunk steps sent their stream frames in bursts
 of 100 under the node's lock and the host's SDO requests timed out (the VM check failed)."""
 SYNC_CATCH_UP_CHUNKS = 25
-"""Most chunks ``catch_up`` (a SYNC's arrival) runs, so that the SYNC takes effect at the next tick
-boundary even when the pacer is behind; the firmware lock is held that long at most."""
+"""Most chunks the pacer runs at once to bring its clock to the tick boundary of an event another thread
+handed it (``at_boundary``: a SYNC), so that the event takes effect there even when the pacer is behind."""
 
 
 def parse_pacing(text: str | float) -> float | None:
@@ -122,10 +129,11 @@ class Pacer:
     In paced modes tick k of the run has the wall-clock slot ``[t0 + k dt, t0 + (k + 1) dt)``, ``dt =
     TS_V / scale``, and is computed once its slot has begun, never earlier: chunk j (ticks ``j c`` to
     ``j c + c - 1``, c = `chunk_ticks`) is due when the slot of its last tick begins, and must be done
-    (with `between_chunks`) by the due time of the next chunk, else it is *late* (an overrun). Between
-    two chunks another thread may call `catch_up` (the SYNC consumer, when a SYNC arrives) to run the
-    ticks whose slot has begun since: a SYNC is then applied at the next tick boundary after its
-    arrival, as in a drive that samples it at its next velocity tick, instead of up to a chunk later.
+    (with `between_chunks`) by the due time of the next chunk, else it is *late* (an overrun). Another
+    thread hands it events with `at_boundary` (the receive thread, a SYNC): the pacer's own thread wakes,
+    runs the ticks up to the tick boundary that followed the event's arrival and calls the event's action
+    there, as a drive samples a SYNC at its next velocity tick. One thread runs the ticks, the SYNC answers
+    and the stream: none waits for another's locks or interpreter lock in the middle of its work.
 
     Parameters
     ----------
@@ -145,13 +153,18 @@ class Pacer:
         self._overruns = 0
         self._ticks = 0
         self._wall = 0.0
-        # the schedule of the run in progress (None outside `run`), shared with `catch_up`
+        # the schedule of the run in progress (None outside `run`), shared with `at_boundary`
         self._lock = threading.Lock()
+        self._wake = threading.Event()
+        self._events: collections.deque[tuple[float, BoundaryAction, threading.Event | None]] = (
+            collections.deque()
+        )
         self._step: Callable[[int], None] | None = None
         self._start = 0.0
         self._tick_s = 0.0
         self._limit: int | None = None
         self._counted = 0  # chunks whose overrun is decided
+        self._thread_ident: int | None = None  # the thread in `run`
 
     def run(
         self,
@@ -159,13 +172,19 @@ class Pacer:
         total_ticks: int | None = None,
         stop: threading.Event | None = None,
         between_chunks: Callable[[], None] | None = None,
+        idle: Callable[[float], None] | None = None,
     ) -> PacingStats:
         """Call ``step(n)`` chunk after chunk until `total_ticks` ran or `stop` is set.
+
+        `idle(timeout_s)`, if given, is how the pacer waits for its next chunk: it may return early (a
+        frame arrived; an event it queued with `at_boundary` runs at once), and free-running it is called
+        with 0 after every chunk (the drive's receiver: ``EmulatorRack``).
 
         `between_chunks` runs after every chunk (e.g. to handle received CAN frames between ticks).
         """
         c = self.chunk_ticks
         start = time.perf_counter()
+        self._thread_ident = threading.get_ident()
         if self.scale is not None:
             with self._lock:
                 # the ticks of an earlier run count as done by now: the schedule goes on from here
@@ -182,25 +201,32 @@ class Pacer:
                     self._chunks += 1
                     if between_chunks is not None:
                         between_chunks()
+                    if idle is not None:
+                        idle(0.0)
                     # free-running: give the interpreter to the host's threads between chunks, as a real
                     # drive takes no CPU from its host (else this loop holds it for whole switch intervals)
                     time.sleep(0)
                     continue
-                chunk = self._ticks // c  # the next chunk not yet complete (catch_up may run parts of it)
+                chunk = self._ticks // c  # the next chunk not yet complete (an event may run parts of it)
                 due = self._start + ((chunk + 1) * c - 1) * self._tick_s
-                now = time.perf_counter()
-                if now < due:
-                    time.sleep(due - now)
+                idled = False
+                while True:  # until the chunk is due, serve the events handed over meanwhile
+                    self._wake.clear()
+                    self._run_events()
                     now = time.perf_counter()
+                    # `idle` runs at least once per chunk: a pacer behind its schedule still reads
+                    if now >= due and (idled or idle is None):
+                        break
+                    if idle is not None:
+                        idle(max(due - now, 0.0))
+                        idled = True
+                    else:
+                        self._wake.wait(due - now)
                 with self._lock:
                     # behind the schedule (the process was held up), the ticks already due run at most
                     # MAX_CATCH_UP_CHUNKS chunks per step, with `between_chunks` after each step; each
                     # chunk still counts, late by its own due time
-                    first = self._ticks // c
-                    self._advance(self._due_ticks(now))
-                    for j in range(first, -(-self._ticks // c)):
-                        lateness = now - (self._start + ((j + 1) * c - 1) * self._tick_s)
-                        self._lateness[j % LATENESS_SAMPLES] = max(lateness, 0.0)
+                    self._advance(self._due_ticks(now), now)
                 if between_chunks is not None:
                     between_chunks()
                 with self._lock:
@@ -208,22 +234,69 @@ class Pacer:
         finally:
             with self._lock:
                 self._step = None
+                for _, _, done in self._events:  # not run: the run is over
+                    if done is not None:
+                        done.set()
+                self._events.clear()
                 if self.scale is not None:
                     self._chunks = -(-self._ticks // c)  # a last, partial chunk of `total_ticks` counts
         self._wall += time.perf_counter() - start
         return self.stats()
 
-    def catch_up(self) -> int:
-        """From another thread, between two chunks: run the ticks whose slot has begun by now, so that the
-        drive's clock is at the next tick boundary (paced runs only; free-running: nothing). Returns the
-        ticks run. Holds the pacer's lock: never call it with a lock the step function takes."""
+    def at_boundary(self, arrival: float, action: BoundaryAction, wait_s: float = 0.0) -> bool:
+        """Call ``action(due_tick, next_boundary)`` in the pacer's thread with the drive's clock at the tick
+        boundary that followed `arrival` (``time.perf_counter`` s; `due_tick` that boundary), or later if the
+        pacer had run beyond it (then the clock is where it stood); `next_boundary` is the wall time (s) of
+        the boundary one tick later. From the pacer's own thread (its `idle`) the action runs when `idle`
+        returns; from another thread the pacer is woken if it waits without `idle` (with one, the action
+        runs when `idle` returns, by the next chunk's due time at the latest), and the caller waits up to
+        `wait_s` for the action to have run. False outside a paced run: nothing is queued and the caller
+        acts itself."""
+        own = threading.get_ident() == self._thread_ident  # the pacer's receiver: runs after its return
+        done = threading.Event() if wait_s > 0 and not own else None
         with self._lock:
-            if self._step is None:
-                return 0
-            before = self._ticks
-            self._advance(self._due_ticks(time.perf_counter(), SYNC_CATCH_UP_CHUNKS))
-            self._count(time.perf_counter())
-            return self._ticks - before
+            if self._step is None or self.scale is None:
+                return False
+            self._events.append((arrival, action, done))
+        if own:
+            return True
+        self._wake.set()
+        if done is not None:
+            done.wait(wait_s)
+        return True
+
+    def _run_events(self) -> None:
+        """The events handed over so far, in order, each at its boundary (the pacer's thread)."""
+        while self._events:
+            with self._lock:
+                arrival, action, done = self._events.popleft()
+                due = self.ticks_due_at(arrival)
+                assert due is not None
+                now = time.perf_counter()
+                self._advance(min(due, self._due_ticks(now, SYNC_CATCH_UP_CHUNKS)), now)
+                try:
+                    action(due, self._start + (due + 1) * self._tick_s)
+                except Exception:  # an event's failure must not stop the drive's clock
+                    logger.exception("event at tick %d failed", due)
+                finally:
+                    if done is not None:
+                        done.set()
+                self._count(time.perf_counter())
+
+    @property
+    def overruns(self) -> int:
+        """Late chunks so far (a plain read)."""
+        return self._overruns
+
+    @property
+    def chunks(self) -> int:
+        """Chunks completed so far (a plain read)."""
+        return self._chunks
+
+    @property
+    def events_pending(self) -> bool:
+        """An event waits for the pacer's thread (its `idle` should return)."""
+        return bool(self._events)
 
     @property
     def ticks(self) -> int:
@@ -244,12 +317,19 @@ class Pacer:
         due = min(due, self._ticks + max_chunks * self.chunk_ticks)
         return due if self._limit is None else min(due, self._limit)
 
-    def _advance(self, target: int) -> None:
-        """Run the ticks up to `target` (under the lock)."""
+    def _advance(self, target: int, now: float) -> None:
+        """Run the ticks up to `target` at wall time `now` (under the lock), and record the start lateness
+        of each chunk they belong to (a chunk run in parts keeps its last part's)."""
         n = target - self._ticks
-        if n > 0 and self._step is not None:
-            self._step(n)
-            self._ticks += n
+        if n <= 0 or self._step is None:
+            return
+        first = self._ticks // self.chunk_ticks
+        self._step(n)
+        self._ticks += n
+        c = self.chunk_ticks
+        for j in range(first, -(-self._ticks // c)):
+            lateness = now - (self._start + ((j + 1) * c - 1) * self._tick_s)
+            self._lateness[j % LATENESS_SAMPLES] = max(lateness, 0.0)
 
     def _count(self, finish: float) -> None:
         """Decide the overruns of the chunks completed since the last call: chunk j is late if `finish`

@@ -12,7 +12,7 @@ import math
 from collections.abc import Iterable, Mapping
 from dataclasses import dataclass
 
-from .contract.bus import N_FILTER_SLOTS
+from .contract.bus import FAULT_REACTION_CHOICES, N_FILTER_SLOTS
 from .contract.current_loop import design_current_loop
 from .contract.excitation import EXCITATION_KINDS
 from .contract.excitation import FIELD_RANGES as EXCITATION_RANGES
@@ -462,6 +462,17 @@ def parameter_table(plant: Plant) -> tuple[ParameterSpec, ...]:
             POSITION_RANGE_RAD,
             description="half width of the travel window around the position where a commissioning session "
             "opened (0 = off): leaving it faults",
+        ),
+        ParameterSpec(
+            "limits.fault_reaction",
+            "",
+            str,
+            FAULT_REACTION_CHOICES[2],
+            choices=FAULT_REACTION_CHOICES,
+            description="fault reaction option code (0x605E) of the supervision faults (travel window, "
+            "following error, host heartbeat lost): coast at once, or brake on profile.deceleration "
+            "(slow_down_ramp) or profile.quick_stop_deceleration (quick_stop_ramp) to standstill, then "
+            "disable; the other faults always coast",
         ),
         ro("motor.J", "kg m^2", motor.J, "rotor inertia"),
         ro("motor.kt", "Nm/A", motor.kt, "torque constant"),

@@ -347,6 +347,21 @@ def pdo_objects(node_id: int) -> dict[int, ODVariable | ODRecord]:
 
 
 # --------------------------------------------------------------------------------------------- runtime
+SYNC_HANDOVER_WAIT_S = 0.002
+"""How long a thread other than the drive's clock (a notifier thread) waits for the clock's thread to
+answer a SYNC it handed over, s (the rack's own receiver does not wait: it answers right after the read)."""
+DELIVERY_MAX_S = 1.0
+"""A frame's receive timestamp older than this (or in the future) is taken for another clock's."""
+
+
+def delivery_delay(timestamp: float) -> float | None:
+    """How long a frame took from its receive `timestamp` (``time.time`` s, as python-can's interfaces
+    give it: the kernel's for SocketCAN, the hub's for python-can-remote) to now, s; None when the
+    timestamp is not of this clock (0, in the future, older than ``DELIVERY_MAX_S``)."""
+    age = time.time() - timestamp
+    return age if 0.0 <= age <= DELIVERY_MAX_S else None
+
+
 @dataclass
 class PdoStatistics:
     """SYNC and PDO counters since boot (or the last reset by 0x2150 sub 1 = 0).
@@ -361,8 +376,8 @@ class PdoStatistics:
     sync_latency_max_s : float
         The longest of these times, s.
     sync_tick_lag_max : int
-        Most velocity ticks between the drive's tick when the SYNC arrived and the tick its TPDOs were
-        sampled at (> 0 when the SYNC arrived while a chunk of ticks was being computed).
+        Most velocity ticks a SYNC took effect (RPDOs applied, TPDOs sampled) after the tick boundary that
+        followed its arrival (0: at that boundary, as a drive samples a SYNC at its next velocity tick).
     rpdo_length_errors, rpdo_refused, tpdo_frames : int
     """
 
@@ -431,8 +446,10 @@ class PdoService:
         self.bitrate = float(bitrate)
         self.max_bus_share = float(max_bus_share)
         self.statistics = PdoStatistics()
-        self.tick_seen = 0
-        """The last drive tick the firmware thread served (the SYNC's arrival tick while a chunk runs)."""
+        self.sync_observer: Callable[[float, int, float | None, bool], None] | None = None
+        """Called after each SYNC answer with (wall time from its arrival, s; velocity ticks it took effect
+        after the boundary that followed its arrival; its delivery delay from the bus, s, or None; whether
+        its TPDOs went to the bus later than one tick after that boundary): the rack's ``SyncTimer``."""
         self._sync_handlers: list[Callable[[], None]] = []
         self._subscribed_rpdo: set[int] = set()
         self._subscribed_sync: int | None = None
@@ -807,7 +824,8 @@ class PdoService:
 
     def add_sync_handler(self, handler: Callable[[], None]) -> None:
         """Call `handler()` at every SYNC in OPERATIONAL, under the node's and the firmware's lock, after
-        the RPDOs of that SYNC were applied and before the SYNC TPDOs are sampled."""
+        the SYNC TPDOs were sampled and sent and the RPDOs of that SYNC applied (its effects are in the
+        next SYNC's TPDOs)."""
         self._sync_handlers.append(handler)
 
     # ------------------------------------------------------------------ run-time plans
@@ -994,7 +1012,6 @@ class PdoService:
         """The event-driven TPDOs due after the chunk that ended at `tick` (drive time) at `now`
         (monotonic s): changed data or the event timer, not within the inhibit time. OPERATIONAL only
         (the caller checks), under the node's lock."""
-        self.tick_seen = tick
         due = [
             (pdo, state)
             for pdo, state in zip(self.tpdo, self._tx_state, strict=True)
@@ -1037,19 +1054,49 @@ class PdoService:
 
     # ------------------------------------------------------------------ SYNC
     def on_sync(self, can_id: int, data: bytes, timestamp: float) -> None:
-        """A SYNC (0 bytes, or 1: the counter, which the drive does not use)."""
-        arrived = time.monotonic()
+        """A SYNC (0 bytes, or 1: the counter, which the drive does not use), from the receive thread: handed
+        to the drive's clock (``host.at_tick_boundary``, the rack's pacer), which answers it at the tick
+        boundary that followed its arrival (the moment this thread took it); without one (free-running, a
+        bare node) answered here."""
         host = self._host
+        read_at = getattr(host.network, "read_at", None)
+        arrival = time.perf_counter() if read_at is None else read_at
         if len(data) > 1 or host.local.nmt.state != "OPERATIONAL":
             return
-        with host._lock:
-            firmware_lock = host.firmware.lock
-            at_once = firmware_lock.acquire(blocking=False)
-            if not at_once:  # a chunk of ticks is being computed: its end is the next tick boundary
-                firmware_lock.acquire()
-            try:
+        delivery = delivery_delay(timestamp)
+        at_boundary = getattr(host, "at_tick_boundary", None)
+        answer = lambda due, deadline: self._answer_sync(arrival, due, delivery, deadline)  # noqa: E731
+        if at_boundary is None or not at_boundary(arrival, answer, SYNC_HANDOVER_WAIT_S):
+            self._answer_sync(arrival, None, delivery)
+
+    def _answer_sync(
+        self,
+        arrival: float,
+        due_tick: int | None,
+        delivery_s: float | None = None,
+        deadline: float | None = None,
+    ) -> None:
+        """Sample and send the SYNC TPDOs, then apply the RPDOs received for this SYNC and run the SYNC
+        handlers (CiA 301: synchronous TPDOs carry the values at the SYNC, synchronous RPDOs are actuated
+        at it; the answer goes out first, the new set-points act from this tick on either way);
+        `due_tick`: the tick boundary after the SYNC's arrival (None: the drive's present tick);
+        `delivery_s`: how long the frame took from the bus to the drive (``delivery_delay``); `deadline`:
+        the wall time (``time.perf_counter`` s) of the boundary one tick after `due_tick`: an answer handed
+        to the bus later is late by more than one velocity tick (None: not judged)."""
+        host = self._host
+        if host.local.nmt.state != "OPERATIONAL":  # stopped or pre-operational since it arrived
+            return
+        tick = due_tick if due_tick is not None else 0
+        answered: float | None = None
+        try:
+            # one hold of the firmware lock: no tick runs between the sampling and the actuation
+            with host._lock, host.firmware.lock:
                 tick = host.firmware.tick
-                arrival_tick = tick if at_once else min(self.tick_seen, tick)
+                with self._one_status():
+                    messages = self._sync_messages()
+                if messages:
+                    host.network.transmit(messages, host.counters)
+                answered = time.perf_counter()
                 for n, state in enumerate(self._rx_state):
                     if state.pending is not None and self.rpdo[n].valid:
                         payload, state.pending = state.pending, None
@@ -1060,18 +1107,29 @@ class PdoService:
                     except Exception as error:  # noqa: BLE001 - a handler's bug must not stop the bus
                         host._last_error = f"SYNC handler: {error}"
                         logger.warning("SYNC handler %r failed: %s", handler, error)
-                with self._one_status():
-                    messages = self._sync_messages()
-            finally:
-                firmware_lock.release()
-            if messages:
-                host.network.transmit(messages, host.counters)
-            latency = time.monotonic() - arrived
-            s = self.statistics
-            s.syncs_received += 1
-            s.syncs_late += latency > TS_V
-            s.sync_latency_max_s = max(s.sync_latency_max_s, latency)
-            s.sync_tick_lag_max = max(s.sync_tick_lag_max, tick - arrival_tick)
+        finally:  # counted also when the answer failed (the bus refused its TPDOs, say)
+            self._count_sync(arrival, answered, tick, due_tick, delivery_s, deadline)
+
+    def _count_sync(
+        self,
+        arrival: float,
+        answered: float | None,
+        tick: int,
+        due_tick: int | None,
+        delivery_s: float | None,
+        deadline: float | None,
+    ) -> None:
+        answered = time.perf_counter() if answered is None else answered
+        latency = answered - arrival
+        ticks_late = 0 if due_tick is None else max(tick - due_tick, 0)
+        s = self.statistics
+        s.syncs_received += 1
+        s.syncs_late += latency > TS_V
+        s.sync_latency_max_s = max(s.sync_latency_max_s, latency)
+        s.sync_tick_lag_max = max(s.sync_tick_lag_max, ticks_late)
+        if self.sync_observer is not None:
+            beyond_a_tick = deadline is not None and answered > deadline
+            self.sync_observer(latency, ticks_late, delivery_s, beyond_a_tick)
 
     @property
     def sync_period_s(self) -> float | None:

@@ -1,12 +1,14 @@
 """Shared test fixtures and helpers: repository paths, the plants, one live montech session per run,
-the offline PRBS measurement, a CPU hog per core, and a check after every test that it left no
-python-can virtual channel and no thread behind.
+the offline PRBS measurement, a CPU hog per core, a stepped drive node with a canopen CiA 402 host
+(``axis``), and a check after every test that it left no python-can virtual channel and no thread
+behind.
 
 Helpers without a lifetime (paths, :func:`prbs_measurement`) are plain names, imported with
 ``from conftest import ...`` (parametrize lists need them at collection time); whatever has a lifetime
 (a session, processes, the leak check) is a fixture. The emulated drive with a host network on one
 virtual channel is :func:`sessions.bench`, a context manager rather than a fixture: tests choose its
-plant, pacing and receive queue and close it mid-test to read the drive afterwards.
+plant, pacing and receive queue and close it mid-test to read the drive afterwards. The drive alone on
+a channel, for a command line to connect to, is :func:`drive_on_bus`, a context manager as well.
 """
 
 from __future__ import annotations
@@ -18,8 +20,11 @@ import sys
 import threading
 import time
 from collections.abc import Callable, Iterator, Sequence
+from contextlib import contextmanager
 from pathlib import Path
+from typing import TYPE_CHECKING
 
+import canopen
 import numpy as np
 import pytest
 from can.interfaces import virtual
@@ -28,6 +33,11 @@ from drive_emulator.contract.excitation import ExcitationSpec, excited_bins
 from drive_emulator.contract.filters import FilterSpec
 from drive_emulator.contract.plant import Plant, load_plant
 from drive_emulator.contract.timing import TS_V
+
+if TYPE_CHECKING:
+    from drive_emulator.emulator import DriveEmulator
+    from drive_emulator.firmware import Firmware
+    from drive_emulator.node import DriveNode
 
 ROOT = Path(__file__).resolve().parent.parent
 PLANTS = ROOT / "plants"
@@ -44,6 +54,28 @@ _LEAK_GRACE_S = 5.0
 def plant_named(stem: str) -> Plant:
     """The plant of ``plants/<stem>.toml``."""
     return load_plant(PLANTS / f"{stem}.toml")
+
+
+@contextmanager
+def drive_on_bus(tmp_path: Path) -> Iterator[tuple[str, DriveEmulator]]:
+    """A free-running emulated drive (node 1, rigid motor) alone on a fresh virtual channel, for a
+    command line to connect to; yields the channel and the drive (``with drive_on_bus(tmp_path) as
+    (channel, drive)``; :func:`sessions.bench` adds a host network)."""
+    import uuid
+
+    import can
+
+    from drive_emulator.emulator import DriveEmulator
+
+    channel = f"faults-{uuid.uuid4().hex}"
+    bus = can.Bus(interface="virtual", channel=channel, receive_own_messages=False)
+    drive = DriveEmulator.from_plant_file(PLANTS / "rigid-motor.toml", 1, tmp_path / "p.json")
+    drive.start(bus, pacing="free")
+    try:
+        yield channel, drive
+    finally:
+        drive.stop()
+        bus.shutdown()
 
 
 @pytest.fixture(scope="session")
@@ -261,3 +293,92 @@ def drive_node(tmp_path: Path) -> Iterator[Callable[[Path], object]]:
             drive.shutdown()
             network.notifier.stop(1.0)
             drive_bus.shutdown()
+
+
+AXIS_PLANT = PLANTS / "montech-belt.toml"
+AXIS_NODE_ID = 1
+
+
+@dataclasses.dataclass
+class Axis:
+    """A drive node on a virtual bus of its own, its firmware stepped by the test, and a stock canopen
+    ``BaseNode402`` host talking to it over SDO on the committed EDS (the ``axis`` fixture)."""
+
+    firmware: Firmware
+    node: DriveNode
+    host: canopen.BaseNode402
+
+    def run(self, seconds: float, chunk_ticks: int = 8) -> None:
+        """Step the drive `seconds` of drive time in chunks, serving the node between them."""
+        ticks = max(1, round(seconds * 4000))
+        while ticks > 0:
+            n = min(chunk_ticks, ticks)
+            self.firmware.run(n)
+            self.node.service()
+            ticks -= n
+
+    def run_until(self, predicate: Callable[[], bool], seconds: float, step_s: float = 0.005) -> float:
+        """Step until `predicate` holds (drive time s it took), at most `seconds`; fails otherwise."""
+        t = 0.0
+        while not predicate():
+            assert t < seconds, f"not within {seconds} s of drive time"
+            self.run(step_s)
+            t += step_s
+        return t
+
+    def read(self, index: int, subindex: int = 0):
+        obj = self.host.sdo[index]
+        return (obj if subindex == 0 and not hasattr(obj, "subindices") else obj[subindex]).raw
+
+    def write(self, index: int, subindex: int, value) -> None:
+        obj = self.host.sdo[index]
+        (obj if subindex == 0 and not hasattr(obj, "subindices") else obj[subindex]).raw = value
+
+    def statusword(self) -> int:
+        return self.read(0x6041)
+
+    def abort(self, index: int, subindex: int, value) -> int:
+        with pytest.raises(canopen.SdoAbortedError) as info:
+            self.write(index, subindex, value)
+        return info.value.code
+
+    def enable(self, mode: int) -> None:
+        self.write(0x6060, 0, mode)
+        for cw in (0x06, 0x07, 0x0F):
+            self.write(0x6040, 0, cw)
+        assert self.statusword() & 0x6F == 0x27, hex(self.statusword())
+
+
+@pytest.fixture
+def axis(tmp_path: Path) -> Iterator[Axis]:
+    """``Axis`` on montech-belt, node ``AXIS_NODE_ID``; shut down after the test."""
+    import uuid
+
+    import can
+
+    from drive_emulator.contract.resources import EDS_FILE
+    from drive_emulator.firmware import Firmware
+    from drive_emulator.node import DriveNetwork, DriveNode
+
+    channel = f"test-cia402-{uuid.uuid4()}"
+    drive_bus = can.Bus(interface="virtual", channel=channel, receive_own_messages=False)
+    firmware = Firmware(load_plant(AXIS_PLANT))
+    firmware.prepare()
+    network = DriveNetwork(drive_bus)
+    network.NOTIFIER_CYCLE = 0.05
+    network.connect()
+    node = DriveNode(firmware, AXIS_NODE_ID, network, tmp_path / "params.json")
+    node.boot()
+    host_network = canopen.Network()
+    host_network.NOTIFIER_CYCLE = 0.05
+    host_network.connect(interface="virtual", channel=channel)
+    host = canopen.BaseNode402(AXIS_NODE_ID, str(EDS_FILE))
+    host_network.add_node(host)
+    host.sdo.RESPONSE_TIMEOUT = 2.0
+    try:
+        yield Axis(firmware, node, host)
+    finally:
+        host_network.disconnect()
+        node.shutdown()
+        network.notifier.stop(1.0)
+        drive_bus.shutdown()

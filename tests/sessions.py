@@ -20,6 +20,10 @@ from drive_emulator.firmware import Firmware
 from tuner_host.client import DriveClient
 from tuner_host.session import TuneOptions, TuningSession
 
+VELOCITY_ONLY = ("velocity",)
+"""``TuneOptions.loops`` of the test sessions that check the velocity loop: the library's default, the
+cascade, adds the position stage (1 to 3 s a session on the suite plants, 6 to 10 s without it)."""
+
 
 @contextmanager
 def bench(plant_or_path, tmp_path: Path, pacing: str | float = "free", host_rx_frames: int = 0):
@@ -49,8 +53,11 @@ def bench(plant_or_path, tmp_path: Path, pacing: str | float = "free", host_rx_f
 
 def tune(plant_or_path, tmp_path: Path, report: bool = True, **options) -> tuple[dict, Firmware]:
     """A whole session with `options` (``TuneOptions``) on a bench; its report and the drive's firmware.
-    With `report` the session writes its folder ``tmp_path / "report"`` (report.json, the plots, the CAN
-    log); ``report=False`` saves the plotting (about 3 s) where a test reads only the report."""
+    The loops are ``VELOCITY_ONLY`` unless `options` name them (``loops=("velocity", "position")`` for
+    the cascade). With `report` the session writes its folder ``tmp_path / "report"`` (report.json, the
+    plots, the CAN log); ``report=False`` saves the plotting (about 3 s) where a test reads only the
+    report."""
+    options = {"loops": VELOCITY_ONLY, **options}
     with bench(plant_or_path, tmp_path) as (drive, network, client):
         folder = tmp_path / "report" if report else None
         report_ = TuningSession(network, client, TuneOptions(**options), report_dir=folder).run()

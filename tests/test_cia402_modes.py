@@ -1,10 +1,10 @@
 """The CiA 402 modes of operation (drive_emulator.cia402.ModeControl through the node's objects).
 
-Each test runs one drive node on a virtual bus of its own with the firmware stepped by the test thread
-(``Axis.run``: ticks, then the node's between-chunk service, as the firmware thread does), and talks to
-it over SDO with a stock ``canopen.BaseNode402`` on the committed EDS: deterministic drive time, real
-SDO transfers and aborts. The master-side tests over PDO and SYNC in real time are in
-test_canopen_master.py.
+Each test runs one drive node on a virtual bus of its own (the ``axis`` fixture of conftest.py) with
+the firmware stepped by the test thread (``Axis.run``: ticks, then the node's between-chunk service, as
+the firmware thread does), and talks to it over SDO with a stock ``canopen.BaseNode402`` on the
+committed EDS: deterministic drive time, real SDO transfers and aborts. The master-side tests over PDO
+and SYNC in real time are in test_canopen_master.py.
 
 The expected values come from independent sources: the unit constants written out from their
 definitions (2 pi / 2^20 rad, 2 pi / 2^20 / 250 us rad/s), the plant file's motor data, the static
@@ -14,24 +14,15 @@ balance current = torque / kt, and the profile planner of ``contract.profile`` f
 from __future__ import annotations
 
 import math
-import uuid
-from collections.abc import Callable, Iterator
-from dataclasses import dataclass
-from pathlib import Path
 
-import can
-import canopen
 import pytest
-from conftest import PLANTS
+from conftest import AXIS_NODE_ID, AXIS_PLANT, Axis
 
 from drive_emulator.contract import bus
 from drive_emulator.contract.plant import PlantFileError, load_plant, plant_from_dict
-from drive_emulator.contract.resources import EDS_FILE
-from drive_emulator.firmware import Firmware
-from drive_emulator.node import DriveNetwork, DriveNode
 
-PLANT = PLANTS / "montech-belt.toml"
-NODE_ID = 1
+PLANT = AXIS_PLANT  # montech-belt: the axis fixture's plant
+NODE_ID = AXIS_NODE_ID
 INC_RAD = 2 * math.pi / 2**20  # one position increment (independent of contract.bus)
 VEL_RAD_S = 2 * math.pi / 2**20 / 250e-6  # one bus velocity unit
 ABORT_INVALID_VALUE = 0x0609_0030
@@ -44,79 +35,6 @@ SW_SET_POINT_ACK = 1 << 12
 SW_TARGET_REACHED = 1 << 10
 SW_FOLLOWING_ERROR = 1 << 13
 SW_INTERNAL_LIMIT = 1 << 11
-
-
-@dataclass
-class Axis:
-    firmware: Firmware
-    node: DriveNode
-    host: canopen.BaseNode402
-
-    def run(self, seconds: float, chunk_ticks: int = 8) -> None:
-        """Step the drive `seconds` of drive time in chunks, serving the node between them."""
-        ticks = max(1, round(seconds * 4000))
-        while ticks > 0:
-            n = min(chunk_ticks, ticks)
-            self.firmware.run(n)
-            self.node.service()
-            ticks -= n
-
-    def run_until(self, predicate: Callable[[], bool], seconds: float, step_s: float = 0.005) -> float:
-        """Step until `predicate` holds (drive time s it took), at most `seconds`; fails otherwise."""
-        t = 0.0
-        while not predicate():
-            assert t < seconds, f"not within {seconds} s of drive time"
-            self.run(step_s)
-            t += step_s
-        return t
-
-    def read(self, index: int, subindex: int = 0):
-        obj = self.host.sdo[index]
-        return (obj if subindex == 0 and not hasattr(obj, "subindices") else obj[subindex]).raw
-
-    def write(self, index: int, subindex: int, value) -> None:
-        obj = self.host.sdo[index]
-        (obj if subindex == 0 and not hasattr(obj, "subindices") else obj[subindex]).raw = value
-
-    def statusword(self) -> int:
-        return self.read(0x6041)
-
-    def abort(self, index: int, subindex: int, value) -> int:
-        with pytest.raises(canopen.SdoAbortedError) as info:
-            self.write(index, subindex, value)
-        return info.value.code
-
-    def enable(self, mode: int) -> None:
-        self.write(0x6060, 0, mode)
-        for cw in (0x06, 0x07, CW_ENABLE):
-            self.write(0x6040, 0, cw)
-        assert self.statusword() & 0x6F == 0x27, hex(self.statusword())
-
-
-@pytest.fixture
-def axis(tmp_path: Path) -> Iterator[Axis]:
-    channel = f"test-cia402-{uuid.uuid4()}"
-    drive_bus = can.Bus(interface="virtual", channel=channel, receive_own_messages=False)
-    firmware = Firmware(load_plant(PLANT))
-    firmware.prepare()
-    network = DriveNetwork(drive_bus)
-    network.NOTIFIER_CYCLE = 0.05
-    network.connect()
-    node = DriveNode(firmware, NODE_ID, network, tmp_path / "params.json")
-    node.boot()
-    host_network = canopen.Network()
-    host_network.NOTIFIER_CYCLE = 0.05
-    host_network.connect(interface="virtual", channel=channel)
-    host = canopen.BaseNode402(NODE_ID, str(EDS_FILE))
-    host_network.add_node(host)
-    host.sdo.RESPONSE_TIMEOUT = 2.0
-    try:
-        yield Axis(firmware, node, host)
-    finally:
-        host_network.disconnect()
-        node.shutdown()
-        network.notifier.stop(1.0)
-        drive_bus.shutdown()
 
 
 def _position_limits(axis: Axis, low_rad: float, high_rad: float) -> None:
@@ -381,7 +299,8 @@ def test_csp_following_error_faults_with_emcy_0x8611(axis: Axis) -> None:
         axis.run(0.001)
     emcy = _wait_emcy(axis, EMCY_FOLLOWING_ERROR)
     assert emcy.register & 1
-    assert axis.statusword() & 0x4F == 0x08  # FAULT
+    assert axis.statusword() & 0x4F == 0x0F  # FAULT REACTION ACTIVE: braking on the 0x6085 ramp
+    axis.run_until(lambda: axis.statusword() & 0x4F == 0x08, seconds=1.0)  # then FAULT
     assert axis.read(0x603F) == EMCY_FOLLOWING_ERROR
     assert "following_error" in axis.firmware.status().faults
 
@@ -413,9 +332,15 @@ def test_a_commissioning_session_arms_the_travel_window_where_it_opened(axis: Ax
     assert axis.firmware.status().state == "enabled"
     axis.write(0x6060, 0, bus.MODE_PROFILE_VELOCITY)
     axis.write(0x60FF, 0, round(20.0 / VEL_RAD_S))
-    axis.run_until(lambda: axis.firmware.status().state == "fault", seconds=0.2)
+    axis.run_until(lambda: axis.firmware.status().state == "fault", seconds=0.4)
     assert "travel_window" in axis.firmware.status().faults
-    assert abs(axis.firmware.status().position - center) <= 0.5 + 25.0 * 0.005  # + coasting one step
+    # the fault reaction brakes from 20 rad/s on the 1000 rad/s^2 quick-stop ramp: v^2 / (2 a) = 0.2 rad,
+    # plus the P loop's lag v tau, tau = J_total / (Kp kt) with the default Kp 0.05 (not the 45 rad of
+    # coasting for 2 s)
+    plant = load_plant(PLANT)
+    tau = plant.total_inertia / (0.05 * plant.motor.kt)
+    braking = 20.0**2 / (2 * 1000.0) + 20.0 * tau
+    assert abs(axis.firmware.status().position - center) <= 0.5 + 20.0 * 0.005 + braking
     assert _wait_emcy(axis, 0xFF01).register & 1
     axis.write(0x2100, 1, bus.SESSION_CMD_ABORT)
     assert axis.firmware.travel_window_center is None

@@ -4,17 +4,17 @@ servo-tune refuses bad options before sending, refuses a faulted drive and clear
 from __future__ import annotations
 
 import json
+import os
 import subprocess
 import sys
 import time
 import uuid
-from contextlib import contextmanager
 from pathlib import Path
 
 import can
 import numpy as np
 import pytest
-from conftest import PLANTS
+from conftest import PLANTS, drive_on_bus
 
 from drive_emulator.cli import main
 from drive_emulator.contract.excitation import ExcitationSpec, excitation_sequence
@@ -128,6 +128,66 @@ def test_run_rejects_a_bad_axis_spec(capsys):
     assert "--axis expects ID:PLANT" in capsys.readouterr().err
 
 
+@pytest.mark.parametrize(
+    ("priority", "refusal", "message"),
+    [
+        (100, None, "--realtime-priority must be in [1, 99] (got 100)"),
+        (50, PermissionError(1, "Operation not permitted"), "--realtime-priority 50: not permitted"),
+    ],
+)
+def test_run_refuses_a_realtime_priority_it_cannot_take(priority, refusal, message, capsys, monkeypatch):
+    calls = []
+
+    def sched_setscheduler(pid, policy, param):
+        calls.append((pid, policy, param.sched_priority))
+        if refusal is not None:
+            raise refusal
+
+    monkeypatch.setattr("drive_emulator.cli.os.sched_setscheduler", sched_setscheduler)
+    argv = ["run", "--interface", "virtual", "--channel", f"rt-{uuid.uuid4()}", "--realtime-priority"]
+    assert main([*argv, str(priority)]) == 2
+    assert message in capsys.readouterr().err
+    assert calls == ([] if refusal is None else [(0, os.SCHED_FIFO, priority)])  # range checked first
+
+
+def test_run_refuses_a_realtime_priority_for_a_free_running_drive(capsys, monkeypatch):
+    calls = []
+    monkeypatch.setattr("drive_emulator.cli.os.sched_setscheduler", lambda *a: calls.append(a))
+    argv = ["run", "--interface", "virtual", "--channel", f"rt-{uuid.uuid4()}", "--pacing", "free"]
+    assert main([*argv, "--realtime-priority", "50"]) == 2
+    assert "--realtime-priority needs a paced run (--pacing realtime or a factor)" in capsys.readouterr().err
+    assert calls == []
+
+
+def test_run_refuses_cpus_this_machine_has_not(capsys, monkeypatch):
+    calls = []
+    monkeypatch.setattr("drive_emulator.cli.os.sched_setaffinity", lambda *a: calls.append(a))
+    argv = ["run", "--interface", "virtual", "--channel", f"rt-{uuid.uuid4()}", "--cpus"]
+    for text, message in (("999", "--cpus must be CPUs of"), ("a,b", "--cpus expects comma-separated CPU")):
+        assert main([*argv, text]) == 2
+        assert message in capsys.readouterr().err
+    assert calls == []
+
+
+def test_cpus_pins_the_drive(monkeypatch):
+    from drive_emulator.cli import _set_cpus
+
+    calls = []
+    monkeypatch.setattr("drive_emulator.cli.os.sched_setaffinity", lambda *a: calls.append(a))
+    first = min(os.sched_getaffinity(0))
+    _set_cpus(str(first))
+    assert calls == [(0, {first})]
+
+
+def test_realtime_priority_sets_sched_fifo_for_the_drives_threads(monkeypatch):
+    from drive_emulator.cli import _set_realtime_priority
+
+    calls = []
+    monkeypatch.setattr("drive_emulator.cli.os.sched_setscheduler", lambda *a: calls.append(a))
+    _set_realtime_priority(50)
+    assert [(pid, policy, param.sched_priority) for pid, policy, param in calls] == [(0, os.SCHED_FIFO, 50)]
+
+
 def test_run_stops_cleanly_on_ctrl_c(tmp_path):
     """The command prints its status line, and SIGINT disables the drive and exits 0."""
     import signal
@@ -215,23 +275,6 @@ def test_servo_tune_refuses_bad_options_before_sending(argv, message, capsys):
         assert listener.recv(0.2) is None
     finally:
         listener.shutdown()
-
-
-@contextmanager
-def drive_on_bus(tmp_path: Path):
-    """A free-running emulated drive (node 1, rigid motor) on a fresh virtual channel; yields the channel
-    and the drive."""
-    from drive_emulator.emulator import DriveEmulator
-
-    channel = f"faults-{uuid.uuid4().hex}"
-    bus = can.Bus(interface="virtual", channel=channel, receive_own_messages=False)
-    drive = DriveEmulator.from_plant_file(PLANTS / "rigid-motor.toml", 1, tmp_path / "p.json")
-    drive.start(bus, pacing="free")
-    try:
-        yield channel, drive
-    finally:
-        drive.stop()
-        bus.shutdown()
 
 
 def latch_host_heartbeat_lost(channel: str, drive) -> None:

@@ -525,6 +525,7 @@ def test_set_plant_state_with_nan_position_is_taken_whole_and_faults_on_the_next
 
 def test_raise_fault_host_heartbeat() -> None:
     fw = Firmware(make_plant(), 4096)
+    fw.set_parameter("limits.fault_reaction", "coast")  # power off at once; braking: test_fault_reaction
     events = Events()
     fw.add_listener(events)
     fw.command_velocity(20.0)

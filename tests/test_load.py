@@ -14,7 +14,7 @@ from pathlib import Path
 
 import pytest
 from conftest import PLANTS
-from sessions import bench
+from sessions import VELOCITY_ONLY, bench
 
 from drive_emulator.contract import bus
 from tuner_host.client import DriveClient
@@ -36,7 +36,8 @@ def test_session_with_a_cpu_hog_per_core_tunes_with_no_sample_lost(
 ) -> None:
     drive_bench = bench(PLANTS / "montech-belt.toml", tmp_path, pacing, host_rx_frames=HOST_RX_FRAMES)
     with drive_bench as (drive, network, client):
-        session = TuningSession(network, client, TuneOptions(), report_dir=tmp_path / "report")
+        options = TuneOptions(loops=VELOCITY_ONLY)
+        session = TuningSession(network, client, options, report_dir=tmp_path / "report")
         report = session.run()
         frames_lost = _read(client, bus.STREAM_FRAMES_LOST)  # given up: the bus took none for about 1 s
         send_waits = _read(client, bus.STREAM_SEND_WAITS)  # found the transmit queue full and waited

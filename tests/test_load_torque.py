@@ -165,6 +165,8 @@ def test_host_watchdog_clears_the_load_torque(tmp_path) -> None:
         while drive.firmware.load_torque_nm != 0.0 and time.monotonic() < end:
             time.sleep(0.01)
         assert drive.firmware.load_torque_nm == 0.0
+        while drive.firmware.status().state == "fault_reaction" and time.monotonic() < end:
+            time.sleep(0.01)  # the fault reaction brakes to standstill first
         assert drive.firmware.status().state == "fault"
 
 

@@ -20,7 +20,7 @@ import can
 import canopen
 import pytest
 from conftest import PLANTS
-from sessions import ENV, hub_and_drive
+from sessions import ENV, VELOCITY_ONLY, hub_and_drive
 
 from drive_emulator.contract import bus
 from drive_emulator.emulator import DriveEmulator
@@ -61,12 +61,13 @@ def host(channel: str) -> Iterator[canopen.Network]:
 
 
 class Tuner(threading.Thread):
-    """A TuningSession on its own network, in a thread; `report` or `error` when it ended."""
+    """A TuningSession (the velocity loop unless `options` name the loops) on its own network, in a
+    thread; `report` or `error` when it ended."""
 
     def __init__(self, network: canopen.Network, node_id: int, **options) -> None:
         super().__init__(daemon=True)
         self.client = DriveClient(network, node_id)
-        self.session = TuningSession(network, self.client, TuneOptions(**options))
+        self.session = TuningSession(network, self.client, TuneOptions(**{"loops": VELOCITY_ONLY, **options}))
         self.report: dict | None = None
         self.error: BaseException | None = None
 

@@ -14,6 +14,7 @@ from __future__ import annotations
 
 import json
 import logging
+import os
 import struct
 import threading
 import time
@@ -648,6 +649,8 @@ def test_host_heartbeat_loss_stops_the_excitation(rig: Rig) -> None:
     assert reaction > 0.1, f"the watchdog fired {reaction:.3f} s after the last heartbeat (timeout 200 ms)"
     emcy = wait_emcy(node, EMCY_HEARTBEAT, timeout=1.0, since=n_log)
     assert emcy.register & 0x01 and emcy.register & (1 << 4)
+    # the fault reaction holds the standstill for 10 ms before it disables (test_fault_reaction.py)
+    assert wait_for(lambda: fw.status().state == "fault", timeout=1.0)
     status = fw.status()
     assert status.state == "fault" and status.faults == ("host_heartbeat_lost",)
     assert status.excitation_end == "stopped"
@@ -711,6 +714,30 @@ def test_commissioning_session_abort_and_commit(rig: Rig, host_heartbeat) -> Non
     assert {name: fw.get(name) for name in SESSION_PARAMS} == SESSION_NEW
     assert abort_code(lambda: write(node, 0x2100, 1, 3)) == ABORT_WRONG_STATE  # nothing left to abort
     assert {name: fw.get(name) for name in SESSION_PARAMS} == SESSION_NEW
+
+
+def test_a_host_still_beating_is_not_lost_while_a_slow_store_holds_the_drive_up(rig, monkeypatch) -> None:
+    """The firmware thread is the drive's receiver: while a store to a slow disk holds it up (0.5 s, beyond
+    the 200 ms watchdog), the host's heartbeats wait unread, behind foreign frames; they are not a lost
+    host."""
+    node, fw = rig.node, rig.firmware
+    task = configure_host_heartbeat(rig.network, node)
+    try:
+        start_prbs(node)
+        time.sleep(0.3)
+        assert fw.exciting
+        real_fsync = os.fsync
+        monkeypatch.setattr("drive_emulator.node.os.fsync", lambda fd: (time.sleep(0.5), real_fsync(fd)))
+        saving = threading.Thread(target=write, args=(node, 0x1010, 1, SAVE))
+        saving.start()
+        time.sleep(0.3)
+        for _ in range(400):  # foreign traffic queued with the heartbeats: more than one read's batch
+            rig.network.send_message(0x123, b"\x00")
+        saving.join(5)
+        time.sleep(0.4)
+        assert fw.exciting and fw.status().faults == (), fw.status().faults
+    finally:
+        task.stop()
 
 
 def test_session_is_restored_when_the_host_heartbeat_stops(rig: Rig) -> None:
@@ -1408,6 +1435,7 @@ def test_cia402_fault_reset_clears_host_heartbeat_lost(rig: Rig) -> None:
         task.stop()
     wait_emcy(node, EMCY_HEARTBEAT, timeout=2.0)
     assert fw.status().faults == ("host_heartbeat_lost",) and read(node, 0x603F) == EMCY_HEARTBEAT
+    assert wait_for(lambda: fw.status().state == "fault", timeout=1.0)  # a reset only once in FAULT
     n_log = len(node.emcy.log)
     write(node, 0x6040, 0, 0x00)
     write(node, 0x6040, 0, 0x80)

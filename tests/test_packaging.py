@@ -92,6 +92,15 @@ class Venv:
         return done.stdout
 
 
+# The first frame on can.Bus(interface="servostar_emu") with a packaged plant by name, as a user writes it.
+OPEN_EMULATOR_BUS = (
+    "import can\n"
+    "with can.Bus(interface='servostar_emu', channel='rigid-motor') as bus:\n"
+    "    frame = bus.recv(10.0)\n"
+    "print(hex(frame.arbitration_id), bytes(frame.data).hex())"
+)
+
+
 def _packaged_files(root: Path) -> set[str]:
     """The package-data files of the source tree, as wheel member names."""
     patterns = ("drive_emulator/contract/data/*", "drive_emulator/plants/*.toml", "tuner_host/templates/*")
@@ -131,6 +140,12 @@ def test_wheel_installs_and_runs_outside_the_source_tree(tmp_path: Path) -> None
         lines = done.stderr.strip().splitlines()
         assert done.returncode == 2 and len(lines) == 1, f"{command}: exit {done.returncode}\n{done.stderr}"
         assert "numba" in lines[0] and EMULATOR_INSTALL in lines[0], lines[0]
+    # python-can finds the interface by its entry point, and it says what it lacks
+    done = venv.run("python", "-c", OPEN_EMULATOR_BUS)
+    assert done.returncode == 1, f"exit {done.returncode}\n{done.stdout}\n{done.stderr}"
+    last = done.stderr.strip().splitlines()[-1]
+    assert last.startswith("can.exceptions.CanInterfaceNotImplementedError: servostar_emu:"), last
+    assert "numba" in last and EMULATOR_INSTALL in last, last
 
     # with the extra: the demo tunes the packaged default plant, the emulator simulates one by name
     venv.check("pip", "install", "--quiet", f"{wheel}[emulator]")
@@ -151,6 +166,11 @@ def test_wheel_installs_and_runs_outside_the_source_tree(tmp_path: Path) -> None
         assert signals["v"].shape == (800,)  # 0.2 s at 4 kHz
     assert (metadata["plant"], metadata["final_state"]) == ("rigid-motor", "enabled")
     assert Path(metadata["plant_file"]).is_relative_to(tmp_path / "venv"), metadata["plant_file"]
+
+    # any python-can program opens the emulated drive by the interface's name: node 1 boots on it
+    first = venv.check("python", "-c", OPEN_EMULATOR_BUS).split()
+    assert first == ["0x701", "00"], first
+    assert not list(work.glob("*.params.json"))  # the parameter file is temporary, not in the folder
 
     # the offline replay a host without the emulator runs: the demo's log, numba gone again
     venv.check("pip", "uninstall", "--quiet", "--yes", "numba")

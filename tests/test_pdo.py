@@ -408,7 +408,10 @@ def test_a_sync_is_answered_on_arrival_not_at_the_next_chunk(rig: Rig) -> None:
     assert delays[len(delays) // 2] < 0.008, delays
 
 
-def test_synchronous_rpdo_takes_effect_at_the_next_sync_and_handlers_run_between(rig: Rig) -> None:
+def test_synchronous_rpdo_takes_effect_at_the_next_sync_after_its_tpdos_were_sampled(rig: Rig) -> None:
+    """CiA 301: at a SYNC the synchronous TPDOs carry the values at the SYNC and the RPDOs received
+    before it are actuated; the drive samples and sends first, so what the RPDO and the SYNC handlers
+    change is in the next SYNC's TPDO."""
     node = rig.node
     node.rpdo.read()
     rpdo = node.rpdo[1]
@@ -420,7 +423,7 @@ def test_synchronous_rpdo_takes_effect_at_the_next_sync_and_handlers_run_between
     tpdo.add_variable(0x60FF)
     tpdo.trans_type = 1
     tpdo.save()
-    # a SYNC handler sees the RPDO of its SYNC applied, and what it writes is in that SYNC's TPDO
+    # a SYNC handler sees the RPDO of its SYNC applied; what it writes is in the next SYNC's TPDO
     seen: list[int] = []
     drive_node = rig.drive.node
 
@@ -438,9 +441,13 @@ def test_synchronous_rpdo_takes_effect_at_the_next_sync_and_handlers_run_between
     rig.monitor.clear()
     rig.monitor.send(0x80, b"")
     assert wait_for(lambda: len(rig.monitor.frames(0x181)) == 1, 1.0)
-    assert seen == [500]
-    assert struct.unpack("<i", rig.monitor.frames(0x181)[0].data)[0] == 501
+    assert wait_for(lambda: seen == [500], 1.0), seen
+    assert struct.unpack("<i", rig.monitor.frames(0x181)[0].data)[0] == 0  # sampled before the actuation
     assert sdo(node, 0x60FF).raw == 501
+    rig.monitor.send(0x80, b"")
+    assert wait_for(lambda: len(rig.monitor.frames(0x181)) == 2, 1.0)
+    assert struct.unpack("<i", rig.monitor.frames(0x181)[1].data)[0] == 501
+    assert seen == [500, 501]
 
 
 def test_acyclic_synchronous_tpdo_goes_out_at_a_sync_after_a_change(rig: Rig) -> None:

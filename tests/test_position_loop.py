@@ -171,6 +171,7 @@ def test_following_error_fault_latches_until_cleared():
         "position_loop.kff_v": 0.0,
         "position_loop.following_error_window": 0.05,
         "position_loop.following_error_time_s": 0.01,
+        "limits.fault_reaction": "coast",  # power off at once; braking: test_fault_reaction.py
     }
     firmware = _position_drive(_plant("rigid-motor"), settings)
     at_fault = []

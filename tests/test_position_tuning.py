@@ -12,16 +12,16 @@ from scipy import signal
 
 from drive_emulator.contract.excitation import ExcitationSpec, excitation_sequence, excited_bins
 from drive_emulator.contract.timing import TS_V
-from tuner_host.position import (
-    analyse_move,
+from tuner_host.position_design import (
     design_kv,
     feedforward,
     position_closed_loop,
-    position_loop_measurement,
     position_open_loop,
     position_peaking_db,
     rule_of_thumb_kv,
 )
+from tuner_host.position_measure import position_loop_measurement
+from tuner_host.position_move import MAX_MATCH_RMS_RAD, analyse_move
 
 FS = 1 / TS_V
 # A rational stand-in for a velocity closed loop: a second-order lag with two ticks of delay,
@@ -242,13 +242,15 @@ def test_analyse_move_refuses_lost_samples_and_short_records() -> None:
 
 
 # ------------------------------------------------------------------------- against the firmware itself
-def test_analyse_move_recovers_the_firmware_following_error() -> None:
-    """A jerk-limited move of the emulated drive offline (no CAN): the following error recovered from the
-    stream's e and v (rounded as the stream rounds them) equals the firmware's theta_ref - theta."""
+@pytest.fixture(scope="module")
+def firmware_move() -> dict:
+    """A jerk-limited move of 2 rad of the emulated drive offline (no CAN; montech-belt, Kv 80 1/s, full
+    velocity feedforward), started 37 ticks into the record: the stream's e and v (rounded as the stream
+    rounds them), the recorder, the planned profile and its duration."""
     from conftest import plant_named
 
     from drive_emulator.firmware import Firmware
-    from tuner_host.position import planned_move
+    from tuner_host.position_move import planned_move
 
     firmware = Firmware(plant_named("montech-belt"))
     profile = {"profile.velocity": 30.0, "profile.acceleration": 1000.0, "profile.deceleration": 800.0}
@@ -266,14 +268,71 @@ def test_analyse_move_recovers_the_firmware_following_error() -> None:
     firmware.run(round((duration + 0.3) / TS_V))
     rec = firmware.recorder.snapshot(firmware.recorder.written - before)
     sampler, planned = planned_move(2.0, 30.0, 1000.0, 800.0, 4e4)
-    assert planned == pytest.approx(duration)
-    analysis = analyse_move(
-        rec.tick, quantised(rec.e), quantised(rec.v), 80.0, 1.0, sampler, planned, 2.0, 0.01, 0.01
+    return {
+        "rec": rec,
+        "duration": duration,
+        "tick": rec.tick,
+        "e": quantised(rec.e),
+        "v": quantised(rec.v),
+        "kv": 80.0,
+        "kff_v": 1.0,
+        "profile": sampler,
+        "planned": planned,
+        "distance": 2.0,
+    }
+
+
+def _analyse(move: dict, **changes):
+    """``analyse_move`` of `move` (``firmware_move``) with `changes` to its entries."""
+    m = {**move, **changes}
+    return analyse_move(
+        m["tick"], m["e"], m["v"], m["kv"], m["kff_v"], m["profile"], m["planned"], m["distance"], 0.01, 0.01
     )
+
+
+def test_analyse_move_recovers_the_firmware_following_error(firmware_move) -> None:
+    """The following error recovered from the stream's e and v equals the firmware's theta_ref - theta."""
+    rec = firmware_move["rec"]
+    assert firmware_move["planned"] == pytest.approx(firmware_move["duration"])
+    analysis = _analyse(firmware_move)
     assert analysis.start_tick == rec.tick[0] + 37
     k0 = 37
     np.testing.assert_allclose(analysis.demand_rad, rec.theta_ref[k0:] - rec.theta_ref[0], atol=1e-9)
     assert np.max(np.abs(analysis.following_error_rad - (rec.theta_ref - rec.theta)[k0:])) < 2e-6
+
+
+@pytest.mark.parametrize(
+    "corruption",
+    [
+        "e one tick behind v",
+        "one v sample off by 1 rad/s",
+        "e and v scaled by 1.001",
+        "planned distance 0.1 % long",
+        "kff_v read as 0.99",
+    ],
+)
+def test_analyse_move_refuses_a_demand_that_does_not_match_the_planned_profile(
+    firmware_move, corruption: str
+) -> None:
+    """A misaligned or corrupted record, or a move other than the planned one, gives a following error
+    off by far more than the stream's resolution: its recovered demand misses the planned profile by
+    more than MAX_MATCH_RMS_RAD, and the analysis refuses it, naming the figure and the limit. The
+    record itself reads far inside the limit."""
+    from tuner_host.position_move import planned_move
+
+    assert _analyse(firmware_move).match_rms_rad < MAX_MATCH_RMS_RAD / 10
+    e, v = firmware_move["e"], firmware_move["v"]
+    spoilt_v = v.copy()
+    spoilt_v[800] += 1.0
+    changes = {
+        "e one tick behind v": {"e": np.concatenate(([e[0]], e[:-1]))},
+        "one v sample off by 1 rad/s": {"v": spoilt_v},
+        "e and v scaled by 1.001": {"e": 1.001 * e, "v": 1.001 * v},
+        "planned distance 0.1 % long": {"profile": planned_move(2.002, 30.0, 1000.0, 800.0, 4e4)[0]},
+        "kff_v read as 0.99": {"kff_v": 0.99},
+    }[corruption]
+    with pytest.raises(ValueError, match=r"match_rms_rad \S+ rad, above the limit 1e-05 rad"):
+        _analyse(firmware_move, **changes)
 
 
 # ---------------------------------------------------------------------------------- the live session
@@ -305,7 +364,8 @@ def test_cascade_session_tunes_the_position_loop(cascade) -> None:
     total = plant_named("montech-belt").total_inertia
     assert firmware.params.get("position_loop.J_ff") == pytest.approx(total, rel=0.03)
     move = position["move"]
-    assert move["match_rms_rad"] < 1e-5  # the demand recovered from the stream is the planned profile
+    # the demand recovered from the stream is the planned profile, well inside the analysis's limit
+    assert move["match_rms_rad"] < MAX_MATCH_RMS_RAD / 5
     assert 0 < move["following_error_rms_rad"] < move["following_error_peak_rad"] < 0.01
     assert firmware.control_mode == "velocity"  # the session leaves profile position mode
     assert firmware.params.get("excitation.injection") == "velocity"
@@ -327,7 +387,7 @@ def test_loops_option() -> None:
     import argparse
 
     from tuner_host.cli import build_parser, loops_argument
-    from tuner_host.session import TuneOptions
+    from tuner_host.session import DEFAULT_LOOPS, TuneOptions
 
     assert loops_argument("velocity,position") == ("velocity", "position")
     assert loops_argument(" velocity ") == ("velocity",)
@@ -337,7 +397,10 @@ def test_loops_option() -> None:
     with pytest.raises(ValueError, match="loops must be one of"):
         TuneOptions(loops=("position",))
     assert build_parser().parse_args(["tune", "--loops", "velocity"]).loops == ("velocity",)
-    assert build_parser().parse_args(["tune"]).loops == ("velocity", "position")  # the CLI's default
+    # one default, the cascade, for the library and the CLI (tune and demo)
+    assert TuneOptions().loops == DEFAULT_LOOPS == ("velocity", "position")
+    assert build_parser().parse_args(["tune"]).loops == DEFAULT_LOOPS
+    assert build_parser().parse_args(["demo"]).loops == DEFAULT_LOOPS
 
 
 def test_replay_gives_the_same_position_result(cascade) -> None:
@@ -348,6 +411,56 @@ def test_replay_gives_the_same_position_result(cascade) -> None:
     (replayed,) = replay_frames(Frames.from_log(read_log(cascade.log)), 1, 1.0)
     assert replayed["outcome"] == "tuned"
     assert to_json_safe(replayed["position"]) == to_json_safe(cascade.report["position"])
+
+
+def _longer_plan(planned_move):
+    """`planned_move` planning a move 0.1 % longer than the drive runs: the record is then of a move other
+    than the planned one (on the offline move of ``firmware_move`` that reads 8e-4 rad RMS)."""
+
+    def plan(distance_rad: float, *settings: float):
+        return planned_move(1.001 * distance_rad, *settings)
+
+    return plan
+
+
+def test_the_replay_refuses_a_move_that_does_not_match_its_plan(cascade, monkeypatch) -> None:
+    """The replay reads the session's move as the session does: with a plan the recorded demand does not
+    match, its position stage does not end, and a committed session it cannot confirm is an error that
+    names the figure and the limit."""
+    from tuner_host import replay
+    from tuner_host.logfile import read_log
+    from tuner_host.replay import Frames, ReplayError, replay_frames
+
+    monkeypatch.setattr(replay, "planned_move", _longer_plan(replay.planned_move))
+    with pytest.raises(
+        ReplayError, match=r"position stage did not end .*match_rms_rad \S+ rad, above the limit"
+    ):
+        replay_frames(Frames.from_log(read_log(cascade.log)), 1, 1.0)
+
+
+def test_a_session_whose_move_does_not_match_its_plan_rolls_back(tmp_path, monkeypatch) -> None:
+    """The live session does not report a verified move it cannot read: the analysis refuses the record
+    (the figure and the limit in the message), the session rolls back and the drive keeps its
+    original parameters."""
+    from conftest import PLANTS
+    from sessions import bench
+
+    from tuner_host import session as session_module
+    from tuner_host.session import TuneOptions, TuningError, TuningSession
+
+    monkeypatch.setattr(session_module, "planned_move", _longer_plan(session_module.planned_move))
+    with bench(PLANTS / "rigid-motor.toml", tmp_path) as (drive, network, client):
+        original = drive.firmware.params.as_dict(writable_only=True)
+        session = TuningSession(network, client, TuneOptions(loops=("velocity", "position")))
+        with pytest.raises(
+            TuningError, match=r"the move's stream cannot be read: .*match_rms_rad \S+ rad, above"
+        ):
+            session.run()
+        now = drive.firmware.params.as_dict(writable_only=True)
+    assert session.report["outcome"] == "rolled_back"
+    assert "position" not in session.report  # no move reported
+    changed = {k: (original[k], now[k]) for k in original if now[k] != original[k]}
+    assert not changed, changed
 
 
 def test_a_failure_in_the_position_stage_restores_the_original_parameters(tmp_path) -> None:
@@ -429,6 +542,8 @@ def test_the_tuned_cascade_follows_3x_better_than_the_rule_of_thumb(stem, tmp_pa
     assert position["measured"]["peaking_db"] <= report["target"]["peaking_db"] + 0.5  # the plain reading too
     # the prediction from the measured velocity loop is what the position loop then measures
     assert abs(position["measured"]["peaking_db"] - position["predicted"]["peaking_db"]) <= 0.5
+    # the recorded demand is the planned move, at least 5x inside the limit the analysis refuses above
+    assert position["move"]["match_rms_rad"] < MAX_MATCH_RMS_RAD / 5, position["move"]["match_rms_rad"]
     params = firmware.params.as_dict(writable_only=True)
     distance = position["move"]["distance_rad"]
     tuned = move_response(plant_file, params, distance)
@@ -453,7 +568,7 @@ def test_position_loop_backs_off_after_a_failed_measurement() -> None:
     """The session's and the replay's loop: a measured peaking above target + 0.5 dB lowers Kv (by at
     least 1 dB); three failures end it unaccepted; a measurement that keeps the target is accepted."""
     from tuner_host.frf import LoopMeasurement
-    from tuner_host.position import POSITION_ATTEMPTS, PositionLoop
+    from tuner_host.position_measure import POSITION_ATTEMPTS, PositionLoop
 
     bins = np.arange(1, 1024) * FS / 2047
     T = velocity_T(bins)

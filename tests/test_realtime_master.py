@@ -3,8 +3,8 @@
 on 127.0.0.1), a stock canopen CSP master at 1 ms SYNC in this one, stream on.
 
 The run is a wall-clock test with three processes on the machine's cores: it is marked ``realtime`` and
-runs alone with ``make test-realtime``, not in ``make test``: on this project's 2-core machine it does not
-meet the limits yet (README, "Real time with a CANopen master").
+runs alone with ``make test-realtime``, not in ``make test``: on this project's 2-core machine about one
+SYNC a minute is still answered late by more than one tick (README, "Real time with a CANopen master").
 """
 
 from __future__ import annotations
@@ -18,7 +18,7 @@ import pytest
 
 from drive_emulator.contract.timing import TS_V
 from drive_emulator.emulator import SyncTimer
-from drive_emulator.pacing import MAX_CATCH_UP_CHUNKS, SYNC_CATCH_UP_CHUNKS, Pacer
+from drive_emulator.pacing import MAX_CATCH_UP_CHUNKS, Pacer
 
 CHUNK_S = 4 * TS_V  # 1 ms
 
@@ -57,29 +57,66 @@ def test_a_stall_makes_the_chunks_it_covers_late_and_the_pacer_catches_up() -> N
     assert d["overruns"] == stats.overruns and d["late_share"] == pytest.approx(stats.overruns / 100)
 
 
-def test_a_sync_catch_up_reaches_the_next_boundary_even_when_the_pacer_is_chunks_behind() -> None:
-    """`catch_up` (a SYNC's arrival) runs every tick whose slot has begun, up to SYNC_CATCH_UP_CHUNKS
-    chunks, though the pacer's own steps take one chunk at a time."""
+def test_an_event_runs_at_the_boundary_after_its_arrival_even_when_the_pacer_is_chunks_behind() -> None:
+    """`at_boundary` (a SYNC's arrival) hands the event to the pacer's thread, which brings the clock to
+    the tick boundary after the arrival in one step (up to SYNC_CATCH_UP_CHUNKS chunks), though its own
+    steps take one chunk at a time, and calls the event there."""
     pacer = Pacer(1.0, chunk_ticks=4)
     ran = [0]
     hold = threading.Event()
+    seen: list[tuple[int, int, str]] = []
 
     def step(n: int) -> None:
         ran[0] += n
 
     def serve() -> None:
         if ran[0] == 4:
-            hold.wait(1.0)  # the pacer stalls after its first chunk (outside its lock), as a held-up process
+            hold.wait(0.02)  # the pacer stalls after its first chunk (outside its lock), as a held-up process
 
-    thread = threading.Thread(target=pacer.run, args=(step, 4 * 40), kwargs={"between_chunks": serve})
+    thread = threading.Thread(target=pacer.run, args=(step, 4 * 60), kwargs={"between_chunks": serve})
     thread.start()
     try:
-        time.sleep(0.012)  # about 48 ticks due, 4 run
-        stepped = pacer.catch_up()
-        assert stepped >= 4 * 8 and stepped <= 4 * SYNC_CATCH_UP_CHUNKS, stepped
-    finally:
+        time.sleep(0.008)  # about 32 ticks due, 4 run
+        arrival = time.perf_counter()
+        due = pacer.ticks_due_at(arrival)
+        queued = pacer.at_boundary(
+            arrival, lambda tick, next_boundary: seen.append((tick, ran[0], threading.current_thread().name))
+        )
         hold.set()
         thread.join(10)
+    finally:
+        hold.set()
+    assert queued and due is not None and due >= 4 * 8
+    assert seen == [(due, due, thread.name)]  # at its boundary, in the pacer's thread
+
+
+def test_chunks_an_event_completes_keep_their_lateness() -> None:
+    """A pacer held up 20 ms, then an event before its own step: the chunks the event runs are late by
+    their own due times, as if the pacer had run them."""
+    pacer = Pacer(1.0, chunk_ticks=4)
+    ran = [0]
+
+    def step(n: int) -> None:
+        ran[0] += n
+
+    def serve() -> None:
+        if ran[0] == 4:
+            time.sleep(0.02)  # held up after the first chunk
+            pacer.at_boundary(time.perf_counter(), lambda tick, next_boundary: None)
+
+    stats = pacer.run(step, 4 * 60, between_chunks=serve)
+    assert stats.lateness_max_s >= 0.018, stats
+    assert 18 <= stats.overruns <= 40, stats
+
+
+def test_events_outside_a_paced_run_are_not_queued() -> None:
+    assert not Pacer(1.0).at_boundary(
+        time.perf_counter(), lambda tick, next_boundary: None
+    )  # no run in progress
+    pacer = Pacer(None, chunk_ticks=4)
+    refused = []
+    pacer.run(lambda n: refused.append(pacer.at_boundary(time.perf_counter(), lambda tick: None)), 40)
+    assert refused and not any(refused)  # free-running: the caller answers itself
 
 
 def test_catch_up_steps_are_bounded() -> None:
@@ -90,10 +127,11 @@ def test_catch_up_steps_are_bounded() -> None:
     assert stats.overruns >= 60
 
 
-def test_no_tick_runs_before_its_slot_and_catch_up_brings_the_clock_to_the_next_boundary() -> None:
+def test_no_tick_runs_before_its_slot_and_events_run_at_the_next_boundary() -> None:
     """Tick k's wall slot begins at start + k dt: a chunk runs when its last tick's slot has begun, never
-    earlier, and `catch_up` (another thread, as at a SYNC's arrival) runs exactly the ticks whose slot
-    has begun by then, so the drive's clock stands at the next tick boundary."""
+    earlier, and an event handed over by another thread (as at a SYNC's arrival) runs with the drive's
+    clock at the tick boundary that followed its arrival (one tick later at most, when the pacer's own
+    chunk came due between the arrival and the hand-over)."""
     pacer = Pacer(1.0, chunk_ticks=4)
     steps: list[tuple[float, int]] = []  # (wall time after the step, ticks run by then)
     ran = [0]
@@ -102,27 +140,24 @@ def test_no_tick_runs_before_its_slot_and_catch_up_brings_the_clock_to_the_next_
         ran[0] += n
         steps.append((time.perf_counter(), ran[0]))
 
+    events: list[tuple[int, int]] = []  # (boundary after the arrival, ticks run when the event ran)
     thread = threading.Thread(target=pacer.run, args=(step, 4 * 300))
     thread.start()
-    caught = []
     try:
+        time.sleep(0.005)
         for k in range(60):
             time.sleep(0.0013 + 0.0001 * (k % 7))
-            before = time.perf_counter()
-            pacer.catch_up()
-            after = time.perf_counter()
-            t0 = pacer._start
-            if t0:
-                caught.append(
-                    (ran[0], math.floor((before - t0) / TS_V) + 1, math.floor((after - t0) / TS_V) + 1)
-                )
+            pacer.at_boundary(time.perf_counter(), lambda tick, next_boundary: events.append((tick, ran[0])))
     finally:
         thread.join(10)
     start = pacer._start
     for wall, ticks in steps:
         assert ticks <= math.floor((wall - start) / TS_V) + 1  # no tick before its slot
-    assert caught and all(low <= ticks <= high for ticks, low, high in caught if ticks < 4 * 300), caught
-    assert sum(n for n in np.diff([0] + [t for _, t in steps]) if 0 < n < 4) > 0, "catch_up ran no part-chunk"
+    assert len(events) == 60
+    late = [ticks - due for due, ticks in events]
+    assert all(0 <= d <= 1 for d in late), late
+    assert late.count(0) >= 50, late
+    assert sum(n for n in np.diff([0] + [t for _, t in steps]) if 0 < n < 4) > 0, "no event ran a part-chunk"
     assert pacer.stats().ticks == 4 * 300 and pacer.stats().chunks == 300
 
 
@@ -132,25 +167,20 @@ def test_free_running_has_no_lateness() -> None:
     assert stats.overruns == 0 and stats.lateness_max_s == 0 and stats.chunks == 100
 
 
-def test_sync_timer_counts_answers_later_than_one_tick(monkeypatch) -> None:
-    clock = [100.0]
-    monkeypatch.setattr("drive_emulator.emulator.time.monotonic", lambda: clock[0])
+def test_sync_timer_counts_answers_later_than_one_tick() -> None:
     timer = SyncTimer(capacity=16)
-    handled = [0]
-    timer._operational = lambda: True
-    timer._handled = lambda: handled[0]
-    for answer_s in (50e-6, 249e-6, 251e-6, 0.6e-3, 2e-3):
-        timer.arrived(0x80, b"", 0.0)
-        clock[0] += answer_s
-        handled[0] += 1  # the node's SYNC consumer ran
-        timer.answered(0x80, b"", 0.0)
-    timer.arrived(0x80, b"", 0.0)  # a SYNC no consumer handled (it unsubscribed): not timed
-    clock[0] += 1.0
-    timer.answered(0x80, b"", 0.0)
+    for answer_s, ticks_late, delivery_s in ((50e-6, 0, 1e-4), (249e-6, 0, None), (251e-6, 1, 3e-4)):
+        timer.record(answer_s, ticks_late, delivery_s)
+    timer.record(0.6e-3, 2, beyond_a_tick=True)
+    timer.record(2e-3, 7, 2e-4, beyond_a_tick=True)
     summary = timer.summary()
-    assert summary["syncs"] == 5 and summary["late"] == 3 and summary["unmatched"] == 1
+    assert summary["syncs"] == 5 and summary["late"] == 3 and summary["late_beyond_a_tick"] == 2
     assert summary["max_us"] == pytest.approx(2000.0)
     assert summary["ticks_histogram"] == [2, 1, 1, 0, 1]  # within 1, 2, 3, 4, more than 4 ticks
+    assert summary["drive_ticks_late_max"] == 7
+    assert summary["drive_ticks_late_histogram"] == [2, 1, 1, 0, 1]
+    assert summary["delivery_p50_us"] == pytest.approx(200.0)  # of the three measured
+    assert summary["delivery_max_us"] == pytest.approx(300.0)
 
 
 @pytest.mark.realtime  # a wall-clock test of three processes, alone: make test-realtime
@@ -166,6 +196,6 @@ def test_csp_master_in_its_own_process_keeps_real_time(tmp_path) -> None:
     assert result["emulator_exit_code"] == 0, (tmp_path / "emulator.err").read_text()[-2000:]
     assert result["frames_lost"] == 0, row
     assert result["late_chunk_share"] <= LATE_CHUNKS_MAX, row
-    assert result["syncs_late_in_ticks"] == 0, row
+    assert result["syncs_late_beyond_a_tick"] == 0, row
     assert result["sync_drive_ticks_late_max"] <= SYNC_LATE_TICKS_MAX, row
     assert master["tpdo4_received"] >= 0.99 * result["syncs_answered"], row

@@ -16,7 +16,7 @@ import can
 import numpy as np
 import pytest
 from conftest import PLANTS
-from sessions import bench, tune
+from sessions import VELOCITY_ONLY, bench, tune
 
 from drive_emulator.contract import bus
 from drive_emulator.contract.model import plant_response
@@ -439,7 +439,7 @@ def test_a_full_disk_after_the_commit_says_the_tuning_is_in_the_drive(tmp_path, 
     monkeypatch.setattr(Path, "write_text", full)
     folder = tmp_path / "report"
     with bench(PLANTS / "rigid-motor.toml", tmp_path) as (drive, network, client):
-        session = TuningSession(network, client, TuneOptions(), report_dir=folder)
+        session = TuningSession(network, client, TuneOptions(loops=VELOCITY_ONLY), report_dir=folder)
         with pytest.raises(TuningError) as error:
             session.run()
         firmware = drive.firmware
@@ -464,7 +464,7 @@ def test_save_that_the_drive_refuses_names_the_drives_reason(tmp_path, monkeypat
     monkeypatch.setattr(DriveNode, "save_parameters", full)
     with bench(PLANTS / "rigid-motor.toml", tmp_path) as (drive, network, client):
         with pytest.raises(TuningError) as error:
-            TuningSession(network, client, TuneOptions(save=True)).run()
+            TuningSession(network, client, TuneOptions(save=True, loops=VELOCITY_ONLY)).run()
         firmware = drive.firmware
     text = str(error.value)
     assert "the drive refused storing the parameters (0x1010)" in text and "No space left on device" in text

@@ -2,7 +2,8 @@
 
 Sub-commands: ``tune`` (the whole auto-tuning session), ``measure`` (open and closed loop only),
 ``reset`` (show and clear the drive's latched faults), ``params get|set|dump|load|save|restore|state``,
-``demo`` (the embedded default: emulator and tuner in one process on the virtual bus).
+``demo`` (the embedded default: emulator and tuner in one process on the virtual bus), ``export`` (a
+report as CSV, MATLAB .mat, python-control FRD data or a CiA 306 DCF).
 """
 
 from __future__ import annotations
@@ -25,7 +26,10 @@ from rich.console import Console
 from rich.progress import BarColumn, Progress, TextColumn, TimeElapsedColumn
 
 from .client import DriveClient, DriveError, check_node_id
+from .export import FORMATS, export_report, read_dcf, write_dcf
+from .report_json import write_text_atomic
 from .session import (
+    DEFAULT_LOOPS,
     DEFAULT_TRAVEL_LIMIT_RAD,
     LOOP_CHOICES,
     TuneOptions,
@@ -186,17 +190,24 @@ def cmd_params(args: argparse.Namespace) -> int:
                         raise DriveError(f"params set expects NAME=VALUE (got {item!r})")
                     client.set(name, _parse_value(text))
             elif args.action == "dump":
-                content = {
-                    "schema": "servo-tune.params/1",
-                    "node_id": args.node_id,
-                    "parameters": client.read_all(),
-                }
-                Path(args.file).write_text(json.dumps(content, indent=2) + "\n")
-                print(f"wrote {len(content['parameters'])} parameters to {args.file}")
+                parameters = client.read_all()
+                if _is_dcf(args.file):
+                    write_dcf(parameters, args.file, args.node_id, args.bitrate)
+                else:
+                    content = {
+                        "schema": "servo-tune.params/1",
+                        "node_id": args.node_id,
+                        "parameters": parameters,
+                    }
+                    write_text_atomic(Path(args.file), json.dumps(content, indent=2) + "\n")
+                print(f"wrote {len(parameters)} parameters to {args.file}")
             elif args.action == "load":
-                content = json.loads(Path(args.file).read_text())
-                client.set_many(content["parameters"])
-                print(f"loaded {len(content['parameters'])} parameters from {args.file}")
+                if _is_dcf(args.file):
+                    parameters = read_dcf(args.file).parameters
+                else:
+                    parameters = json.loads(Path(args.file).read_text())["parameters"]
+                client.set_many(parameters)
+                print(f"loaded {len(parameters)} parameters from {args.file}")
             elif args.action == "save":
                 client.save()
                 print("parameters stored in the drive (0x1010)")
@@ -205,6 +216,18 @@ def cmd_params(args: argparse.Namespace) -> int:
                 print("factory defaults restored (0x1011)")
         finally:
             client.close()
+    return 0
+
+
+def _is_dcf(file: str) -> bool:
+    """params dump / load: a file ending in .dcf is a CiA 306 DCF, any other JSON."""
+    return Path(file).suffix.lower() == ".dcf"
+
+
+def cmd_export(args: argparse.Namespace) -> int:
+    """A report's measured FRFs (csv, mat, frd) or tuned parameters (dcf) as a file (``export``)."""
+    path = export_report(args.report, args.format, args.out)
+    print(f"wrote {path} ({args.format})")
     return 0
 
 
@@ -558,10 +581,6 @@ def _strategy_argument(parser: argparse.ArgumentParser, text: str) -> None:
     )
 
 
-DEFAULT_LOOPS = ("velocity", "position")
-"""``--loops`` when not given: the cascade (``TuneOptions`` alone defaults to the velocity loop)."""
-
-
 def loops_argument(text: str) -> tuple[str, ...]:
     """``--loops velocity,position`` -> ("velocity", "position"); one of ``session.LOOP_CHOICES``."""
     loops = tuple(part.strip() for part in text.split(",") if part.strip())
@@ -610,7 +629,9 @@ def build_parser() -> argparse.ArgumentParser:
     )
     params.add_argument("action", choices=["get", "set", "dump", "load", "save", "restore", "state"])
     params.add_argument("names", nargs="*", help="get: NAME ...; set: NAME=VALUE ...")
-    params.add_argument("--file", help="dump / load: the parameter file (JSON)")
+    params.add_argument(
+        "--file", help="dump / load: the parameter file (a CiA 306 DCF if it ends in .dcf, else JSON)"
+    )
     _bus_arguments(params)
     params.set_defaults(func=cmd_params)
 
@@ -655,6 +676,20 @@ def build_parser() -> argparse.ArgumentParser:
     listen.add_argument("--report", help="report folder")
     listen.add_argument("--json", action="store_true")
     listen.set_defaults(func=cmd_listen)
+
+    export = sub.add_parser(
+        "export", help="a report's measured FRFs (csv, mat, frd) or tuned parameters (dcf) as a file"
+    )
+    export.add_argument("report", help="a report folder or its report.json")
+    export.add_argument(
+        "--format",
+        required=True,
+        choices=FORMATS,
+        help="csv: FRFs, magnitude dB, phase deg, coherence; mat: MATLAB structs (f_hz, H, coherence); "
+        "frd: npz of omega rad/s and response for control.frd; dcf: CiA 306 DCF of the tuned parameters",
+    )
+    export.add_argument("--out", required=True, help="the file to write (dcf: must end in .dcf)")
+    export.set_defaults(func=cmd_export)
 
     demo = sub.add_parser("demo", help="emulator and tuner in one process on the virtual bus")
     demo.add_argument(

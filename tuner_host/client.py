@@ -23,7 +23,7 @@ from pathlib import Path
 import can
 import canopen
 from canopen.nmt import NMT_STATES
-from canopen.objectdictionary import ODRecord
+from canopen.objectdictionary import ODRecord, ODVariable
 from canopen.sdo import SdoClient
 from canopen.sdo.constants import (
     ABORT_APPLICATION_DEVICE_STATE,
@@ -49,6 +49,8 @@ DEFAULT_EDS = EDS_FILE
 HOST_ID_RANGE = range(0x40, 0x80)  # where a tuner picks its own node id when none is given
 HOST_ID_LISTEN_S = 0.3  # how long the tuner listens for the heartbeats of the nodes on the bus
 SDO_RESPONSE_TIMEOUT_S = 1.0  # canopen's default is 0.3 s
+FAULT_REACTION_WAIT_S = 5.0  # how long a host waits for the drive's fault reaction (braking) to end
+FAULT_REACTION_POLL_S = 0.02
 _HEARTBEAT_OPERATIONAL = {name: code for code, name in NMT_STATES.items()}["OPERATIONAL"]
 # the watchdog and the session command: refused (device state) while another host's session is open,
 # and then the refusal names the session's owner
@@ -327,7 +329,7 @@ class DriveClient:
         """Read parameter `name` (``group.field``); choices come back as their names."""
         var = self._variable(name)
         raw = var.raw
-        choices = _choices(var.od)
+        choices = parameter_choices(var.od)
         if choices:
             return choices.get(int(raw), int(raw))
         return raw
@@ -336,7 +338,7 @@ class DriveClient:
         """Write parameter `name`; a refused write raises DriveError with the drive's reason."""
         var = self._variable(name)
         if isinstance(value, str):
-            lookup = {text: code for code, text in _choices(var.od).items()}
+            lookup = {text: code for code, text in parameter_choices(var.od).items()}
             if value not in lookup:
                 raise DriveError(f"parameter '{name}' has no choice {value!r} (allowed: {', '.join(lookup)})")
             value = lookup[value]
@@ -423,6 +425,17 @@ class DriveClient:
             last_error=str(self._read(bus.DRIVE_STATUS_LAST_ERROR)) if with_text else "",
         )
 
+    def wait_fault_reaction_end(self, timeout_s: float = FAULT_REACTION_WAIT_S) -> DriveState:
+        """The drive's state once its fault reaction has ended (state ``fault_reaction``: a fault is
+        latched and the drive brakes to standstill before it disables; a fault reset is ignored
+        meanwhile), read every 20 ms for up to `timeout_s`; the last state read if it still runs."""
+        deadline = time.monotonic() + timeout_s
+        status = self.status(with_text=False)
+        while status.state == "fault_reaction" and time.monotonic() < deadline:
+            time.sleep(FAULT_REACTION_POLL_S)
+            status = self.status(with_text=False)
+        return status
+
     def last_error(self) -> str:
         try:
             return str(self._read(bus.DRIVE_STATUS_LAST_ERROR))
@@ -448,7 +461,8 @@ class DriveClient:
         self._controlword_path([bus.CW_DISABLE_VOLTAGE, bus.CW_FAULT_RESET, bus.CW_DISABLE_VOLTAGE])
 
     def clear_faults(self) -> DriveState:
-        """The fault reset, then the drive's state read back."""
+        """The fault reset (after the fault reaction has ended), then the drive's state read back."""
+        self.wait_fault_reaction_end()
         self.reset_fault()
         return self.status()
 
@@ -565,7 +579,7 @@ class DriveClient:
         self.network.nodes.pop(self.node_id, None)
 
 
-def _choices(od_variable) -> dict[int, str]:
+def parameter_choices(od_variable: ODVariable) -> dict[int, str]:
     """A choice parameter's codes and names: the EDS has no field for them, so the drive lists them in the
     object's description as ``0=off, 1=lag1, ...`` (canopen's value descriptions, where present, win)."""
     if od_variable.value_descriptions:

@@ -49,24 +49,20 @@ from drive_emulator.contract.stream import COUNTER_MODULO
 from drive_emulator.contract.timing import TS_V
 
 from .capture import CounterProgression, _nearest_agreeing, decode_capture
-from .client import DEFAULT_EDS, _choices
+from .client import DEFAULT_EDS, parameter_choices
 from .fit import MotorData
 from .inertia import estimate_inertia
 from .pi_design import PIDesign
-from .position import (
-    DEFAULT_POSITION_WINDOW_RAD,
+from .position_design import feedforward, identified_inertia
+from .position_measure import (
     POSITION_SETTINGS,
     POSITION_STEP_SETTLE_S,
     PositionLoop,
-    analyse_move,
     estimate_position,
-    feedforward,
-    identified_inertia,
-    move_record,
-    planned_move,
     position_section,
     position_step,
 )
+from .position_move import DEFAULT_POSITION_WINDOW_RAD, analyse_move, move_record, planned_move
 from .procedure import (
     MEASUREMENT_RETRIES,
     RANGING_BITS_LESS,
@@ -381,7 +377,7 @@ class ObjectNames:
             return f"0x{transfer.index:04X}.{transfer.subindex}", transfer.data, transfer.data
         try:
             raw = var.decode_raw(transfer.data)
-            choices = _choices(var)
+            choices = parameter_choices(var)
             value = choices.get(int(raw), int(raw)) if choices else raw
         except (canopen.objectdictionary.ObjectDictionaryError, struct.error, ValueError, TypeError):
             return None
@@ -1210,6 +1206,11 @@ def _replay(session: SessionLog, prbs: list[Measurement], peaking_db, max_lost_s
             f"node {node}: the replay accepts the last verification, but the session was not committed"
         )
     if session.outcome_command == bus.SESSION_CMD_COMMIT:
+        if position_windows and not position_done:
+            raise ReplayError(
+                f"node {node}: the session committed, but the replay's position stage did not end "
+                f"({report['position']['problem']})"
+            )
         if not accepted:
             raise ReplayError(
                 f"node {node}: the session committed, but the replay does not accept its last verification"
@@ -1342,7 +1343,7 @@ def replay_position_stage(
     windows: list[Measurement],
     peaking_db: float,
 ) -> tuple[dict, bool]:
-    """The position stage from its logged windows, through the live session's functions (``position``):
+    """The position stage from its logged windows, through the live session's functions (``position_*``):
     the loop of the position-loop measurements (each checked against the Kv the session wrote), the
     position step and the move. Returns report.json's ``position`` section and whether the stage ended
     (False: the live session stopped inside it; the section then says where, in ``problem``)."""
@@ -1406,18 +1407,22 @@ def replay_position_stage(
                 held["profile.jerk"],
             )
             decoded = decode_capture(frames, m.stream_start)
-            analysis = analyse_move(
-                decoded.tick,
-                decoded.a,
-                decoded.b,
-                kv,
-                held["position_loop.kff_v"],
-                sampler,
-                duration,
-                bus.position_from_bus(m.target_position),
-                held["position_loop.position_window"] or DEFAULT_POSITION_WINDOW_RAD,
-                held["position_loop.position_window_time_s"],
-            )
+            try:
+                analysis = analyse_move(
+                    decoded.tick,
+                    decoded.a,
+                    decoded.b,
+                    kv,
+                    held["position_loop.kff_v"],
+                    sampler,
+                    duration,
+                    bus.position_from_bus(m.target_position),
+                    held["position_loop.position_window"] or DEFAULT_POSITION_WINDOW_RAD,
+                    held["position_loop.position_window_time_s"],
+                )
+            except ValueError as error:  # as the live session: its stage stopped there and rolled back
+                text = f"the move's stream on line {m.line} cannot be read: {error}"
+                return {"problem": f"replay: {text}: the session stopped in the position stage"}, False
             move = move_record(analysis, held)
     if not loop.accepted or step is None or move is None or measured is None:
         where = (

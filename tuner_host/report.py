@@ -492,7 +492,7 @@ def _plot_step(report: Mapping[str, Any], path: Path) -> Path | None:
 
 def _plot_position_loop(report: Mapping[str, Any], path: Path) -> Path | None:
     """The position stage's open and closed loop: measured L_pos and T_pos, and L_pos predicted from the
-    verified velocity loop (``position.position_open_loop``)."""
+    verified velocity loop (``position_design.position_open_loop``)."""
     curves = _get(report, "position", "curves")
     if not isinstance(curves, Mapping):
         return None

@@ -53,6 +53,7 @@ __all__ = [
     "filter_json",
     "set_report_result",
     "to_json_safe",
+    "write_bytes_atomic",
     "write_report_json",
     "write_text_atomic",
 ]
@@ -267,9 +268,9 @@ class Timing(TypedDict, total=False):
 
 
 class Position(TypedDict, total=False):
-    """The position stage (``--loops velocity,position``; ``position.position_section``): the gains
-    written (Kv 1/s, kff_v, kff_a, J_ff kg m^2 and where J_ff came from), the position loop predicted
-    from the verified velocity loop and measured (``predicted``: ``position.PositionDesign``;
+    """The position stage (``--loops velocity,position``; ``position_measure.position_section``): the
+    gains written (Kv 1/s, kff_v, kff_a, J_ff kg m^2 and where J_ff came from), the position loop predicted
+    from the verified velocity loop and measured (``predicted``: ``position_design.PositionDesign``;
     ``measured``: peaking_db, certain_peaking_db, bandwidth_hz, crossover_hz), every measurement's
     verdict (``attempts``), the curves (``freq_hz``, ``coherence``, ``measured_L``, ``measured_T``,
     ``predicted_L`` on ``predicted_freq_hz``), the position step (``step``: metrics, step_rad, curve),
@@ -590,13 +591,16 @@ def build_measure_report(
 
 
 # ---------------------------------------------------------------------------------------- files
-def write_text_atomic(path: Path, text: str) -> None:
-    """Write `text` to `path` through a temporary file and a rename: a full disk leaves the old file
-    (or none), never a truncated one."""
+def _write_atomic(path: str | Path, content: str | bytes) -> None:
+    """Write `content` (text as UTF-8) to `path` through a temporary file beside it and a rename: a
+    full disk leaves the old file (or none), never a truncated one."""
     path = Path(path)
     temporary = path.with_name(f".{path.name}.tmp")
     try:
-        temporary.write_text(text, encoding="utf-8")
+        if isinstance(content, str):
+            temporary.write_text(content, encoding="utf-8")
+        else:
+            temporary.write_bytes(content)
         os.replace(temporary, path)
     except OSError as error:
         temporary.unlink(missing_ok=True)
@@ -604,6 +608,16 @@ def write_text_atomic(path: Path, text: str) -> None:
     except BaseException:
         temporary.unlink(missing_ok=True)
         raise
+
+
+def write_text_atomic(path: str | Path, text: str) -> None:
+    """Write `text` (UTF-8) to `path` atomically (:func:`_write_atomic`)."""
+    _write_atomic(path, text)
+
+
+def write_bytes_atomic(path: str | Path, data: bytes) -> None:
+    """Write `data` to `path` atomically (:func:`_write_atomic`)."""
+    _write_atomic(path, data)
 
 
 def write_report_json(report: Report, path: Path) -> Path:

@@ -21,12 +21,13 @@
 6. verify: measure the new open and closed loop and a small velocity step; back off or roll back when
    the measured peaking exceeds the target by more than 0.5 dB or the loop looks unstable (the loop of
    ``verification``, which the replay runs on the logged measurements);
-7. with ``loops = ("velocity", "position")``: the position stage (``position``): Kv from the verified
-   velocity closed loop by the same peaking rule, full velocity and acceleration feedforward with the
-   identified total inertia, the position loop measured with a PRBS at the position demand (in
-   motion, on a profile move's cruise, where the velocity loop was measured in motion) and backed off
-   until its peaking keeps the target + 0.5 dB, then a position step and a jerk-limited profile
-   position move (0x607A with the set-point handshake) read from the stream;
+7. with ``loops = ("velocity", "position")``: the position stage (``position_design``,
+   ``position_measure``, ``position_move``): Kv from the verified velocity closed loop by the same
+   peaking rule, full velocity and acceleration feedforward with the identified total inertia, the
+   position loop measured with a PRBS at the position demand (in motion, on a profile move's cruise,
+   where the velocity loop was measured in motion) and backed off until its peaking keeps the target
+   + 0.5 dB, then a position step and a jerk-limited profile position move (0x607A with the set-point
+   handshake) read from the stream;
 8. commit (and ``save``), or on any failure, timeout, fault or Ctrl-C: restore the backup (Kv and the
    feedforward with the rest) and leave the drive disabled, not exciting, in profile velocity mode
    (read back before the message says so).
@@ -69,25 +70,26 @@ from .fit import MotorData
 from .frf import LoopMeasurement
 from .inertia import estimate_inertia
 from .pi_design import PIDesign, predict
-from .position import (
-    DEFAULT_POSITION_WINDOW_RAD,
+from .position_design import feedforward, identified_inertia
+from .position_measure import (
     IN_MOTION_MARGIN_S,
     IN_MOTION_PERIODS,
-    MOVE_SETTLE_S,
     POSITION_ATTEMPTS,
     POSITION_SETTINGS,
     POSITION_STEP_SETTLE_S,
     PositionLoop,
-    analyse_move,
     estimate_position,
-    feedforward,
-    identified_inertia,
-    move_record,
-    move_settings,
-    planned_move,
     position_section,
     position_step,
     quantise_position_amplitude,
+)
+from .position_move import (
+    DEFAULT_POSITION_WINDOW_RAD,
+    MOVE_SETTLE_S,
+    analyse_move,
+    move_record,
+    move_settings,
+    planned_move,
 )
 from .procedure import (
     MEASUREMENT_RETRIES,
@@ -140,6 +142,9 @@ DEFAULT_TRAVEL_LIMIT_RAD = 500.0  # 80 motor revolutions: what measuring in moti
 
 LOOP_CHOICES = (("velocity",), ("velocity", "position"))
 """What ``--loops`` may name: the velocity loop alone, or the cascade with the position loop."""
+DEFAULT_LOOPS = ("velocity", "position")
+"""The loops a session tunes unless told otherwise: the cascade (``TuneOptions.loops`` and ``--loops``
+of ``servo-tune tune`` and ``demo``)."""
 
 
 class TuningError(RuntimeError):
@@ -184,7 +189,8 @@ class TuneOptions:
         drive is refused.
     loops : tuple of str
         The loops to tune, in cascade order: ``("velocity",)`` or ``("velocity", "position")`` (then
-        the position stage follows the velocity loop's verification: ``position``).
+        the position stage follows the velocity loop's verification); default ``DEFAULT_LOOPS``, the
+        cascade.
     """
 
     peaking_db: float = 1.0
@@ -203,7 +209,7 @@ class TuneOptions:
     measure_only: bool = False
     strategy: str = DEFAULT_STRATEGY
     clear_faults: bool = False
-    loops: tuple[str, ...] = ("velocity",)
+    loops: tuple[str, ...] = DEFAULT_LOOPS
 
     def __post_init__(self) -> None:
         if tuple(self.loops) not in LOOP_CHOICES:
@@ -518,7 +524,7 @@ class TuningSession:
         if not loop.accepted:
             raise TuningError(loop.failure())
         if "position" in o.loops:
-            # 7. the position loop and feedforward, on the verified velocity loop (``position``)
+            # 7. the position loop and feedforward, on the verified velocity loop (``position_*``)
             self._position_stage(plan, measured, bits, report)
         report["outcome"] = "tuned"
         self._check_log()  # a session without its log is not committed
@@ -659,7 +665,7 @@ class TuningSession:
         c.configure_stream(False)
         frames = self.capture.stop()
         status = c.status()
-        if status.state == "fault":
+        if status.state in ("fault", "fault_reaction"):
             raise TuningError(f"the drive faulted during the measurement: {', '.join(status.faults)}")
         if not done:
             raise TuningError(f"timeout: the stream stopped for {STREAM_STALL_S:g} s before tick {end_tick}")
@@ -925,8 +931,8 @@ class TuningSession:
 
     # ------------------------------------------------------------------ the position stage
     def _position_stage(self, plan: TuningPlan, verified: LoopMeasurement, bits: int, report: Report) -> None:
-        """Kv from the verified velocity closed loop (``position.PositionLoop``), the feedforward from the
-        identified total inertia, the position loop measured (PRBS at the position demand) until its
+        """Kv from the verified velocity closed loop (``position_measure.PositionLoop``), the feedforward
+        from the identified total inertia, the position loop measured (PRBS at the position demand) until its
         peaking keeps the target, then a position step and a jerk-limited move there and back, all in
         the commissioning session (a failure rolls Kv and the feedforward back with the rest)."""
         c, o, motor = self.client, self.options, self._motor
@@ -1090,7 +1096,7 @@ class TuningSession:
 
     def _position_move(self, kv: float, ff, J_total: float, motor) -> dict:
         """A jerk-limited move (profile position, 0x607A with the set-point handshake) there and back,
-        inside the travel limit; the way there is read from the stream (``position.analyse_move``)."""
+        inside the travel limit; the way there is read from the stream (``position_move.analyse_move``)."""
         c, o = self.client, self.options
         remaining = o.travel_limit_rad - self._travel_rad
         window = float(c.get("limits.travel_window"))
@@ -1256,7 +1262,7 @@ class TuningSession:
         be closed, so the drive's watchdog restores its snapshot once the heartbeat stops."""
         c = self.client
         try:
-            status = c.status()
+            status = c.wait_fault_reaction_end()  # "disabled" only once a fault's braking has ended
             exciting = c.excitation_running()
         except (canopen.SdoCommunicationError, canopen.SdoAbortedError, can.CanError):
             if not in_session:

@@ -437,7 +437,8 @@ except (OSError, ValueError) as error:
     sys.exit()
 m, s = r["master"], r["sync_answer"]
 print(f"INFO {r['late_chunks']} of {r['chunks']} chunks late ({r['late_chunk_share'] * 100:.3f} %), "
-      f"{r['syncs_late_in_ticks']} of {r['syncs_answered']} SYNCs answered later than one tick "
+      f"{r['syncs_late_beyond_a_tick']} of {r['syncs_answered']} SYNCs answered late by more than one tick, "
+      f"{r['syncs_late_in_ticks']} later than one tick after their arrival "
       f"({s['tick_s'] * 1e6:.0f} us of wall time; p99 {s['p99_us']:.0f} us, max {s['max_us']:.0f} us), "
       f"in drive time at most {r['sync_drive_ticks_late_max']} tick(s) late, frames lost {r['frames_lost']}, "
       f"{m['tpdo4_received']} TPDO4, following error peak {m['following_error_peak_rad'] * 1e3:.1f} mrad")
@@ -447,8 +448,8 @@ if m["drive_fault"] or m["teardown_error"]:
     print(f"FAIL the drive faulted or did not answer at the end: {m['teardown_error']}")
 if r["late_chunk_share"] > 0.001:
     print(f"FAIL {r['late_chunk_share'] * 100:.3f} % of the chunks late (at most 0.1 %)")
-if r["syncs_late_in_ticks"] or r["sync_drive_ticks_late_max"] > 1:
-    print(f"FAIL {r['syncs_late_in_ticks']} SYNCs answered later than one velocity tick "
+if r["syncs_late_beyond_a_tick"] or r["sync_drive_ticks_late_max"] > 1:
+    print(f"FAIL {r['syncs_late_beyond_a_tick']} SYNCs answered late by more than one velocity tick "
           f"(in drive time at most {r['sync_drive_ticks_late_max']} ticks late)")
 if r["frames_lost"]:
     print(f"FAIL {r['frames_lost']} frames lost in the CSP run")

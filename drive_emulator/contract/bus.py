@@ -123,6 +123,7 @@ PROFILE_ACCELERATION = ObjectAddress(0x6083, 0, "profile.acceleration")
 PROFILE_DECELERATION = ObjectAddress(0x6084, 0, "profile.deceleration")
 QUICK_STOP_DECELERATION = ObjectAddress(0x6085, 0, "profile.quick_stop_deceleration")
 MOTION_PROFILE_TYPE = ObjectAddress(0x6086, 0)
+FAULT_REACTION_OPTION_CODE = ObjectAddress(0x605E, 0, "limits.fault_reaction")
 POSITION_ENCODER_INCREMENTS = ObjectAddress(0x608F, 1)
 POSITION_ENCODER_REVOLUTIONS = ObjectAddress(0x608F, 2)
 VELOCITY_FACTOR_NUMERATOR = ObjectAddress(0x6096, 1)
@@ -188,7 +189,13 @@ STREAM_DECIMATIONS = (1, 2, 4, 8)
 
 # --- drive state (0x2130 sub 1), fault bits (sub 2), excitation end reasons (0x2110 sub 3) ---
 STATE_DISABLED, STATE_ENABLED, STATE_FAULT = 0, 1, 2
-DRIVE_STATE_NAMES = {STATE_DISABLED: "disabled", STATE_ENABLED: "enabled", STATE_FAULT: "fault"}
+STATE_FAULT_REACTION = 3  # a fault is latched and the drive brakes on a ramp before it disables
+DRIVE_STATE_NAMES = {
+    STATE_DISABLED: "disabled",
+    STATE_ENABLED: "enabled",
+    STATE_FAULT: "fault",
+    STATE_FAULT_REACTION: "fault_reaction",
+}
 
 FAULT_OVERSPEED = 1
 FAULT_CURRENT_CLAMP = 2
@@ -205,6 +212,13 @@ FAULT_NAMES = {
     FAULT_TRAVEL_WINDOW: "travel_window",
 }
 """Latched fault bits, as the bit mask in 0x2130 sub 2 -> name."""
+BRAKING_FAULTS = FAULT_HOST_HEARTBEAT | FAULT_FOLLOWING_ERROR | FAULT_TRAVEL_WINDOW
+"""Supervision faults: the power stage, the current loop and the feedback still work, so the fault
+reaction (0x605E) may brake on a ramp first. The others (overspeed: the velocity loop that would brake is
+the suspect; current clamped too long; non-finite plant state) switch the power stage off at once."""
+FAULT_REACTION_CHOICES = ("coast", "slow_down_ramp", "quick_stop_ramp")
+"""0x605E fault reaction option code (CiA 402) = position here: 0 disable drive, the motor coasts; 1 slow
+down on the slow-down ramp (0x6084), 2 on the quick-stop ramp (0x6085), then disable."""
 
 EXC_END_NONE = 0
 EXC_END_COMPLETE = 1  # a chirp reached its end
@@ -227,6 +241,7 @@ SWITCHED_ON = "SWITCHED ON"
 OPERATION_ENABLED = "OPERATION ENABLED"
 QUICK_STOP_ACTIVE = "QUICK STOP ACTIVE"
 FAULT = "FAULT"
+FAULT_REACTION_ACTIVE = "FAULT REACTION ACTIVE"
 
 STATUSWORD_PATTERNS = {
     SWITCH_ON_DISABLED: 0x0040,
@@ -235,6 +250,7 @@ STATUSWORD_PATTERNS = {
     OPERATION_ENABLED: 0x0027,
     QUICK_STOP_ACTIVE: 0x0007,
     FAULT: 0x0008,
+    FAULT_REACTION_ACTIVE: 0x000F,
 }
 STATUS_REMOTE = 1 << 9
 STATUS_WARNING = 1 << 7
