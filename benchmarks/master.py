@@ -156,7 +156,8 @@ def default_realtime_priority() -> int:
 
     if not hasattr(os, "sched_setscheduler"):
         return 0
-    allowed = os.geteuid() == 0 or resource.getrlimit(resource.RLIMIT_RTPRIO)[0] >= EMULATOR_RT_PRIORITY
+    soft = resource.getrlimit(resource.RLIMIT_RTPRIO)[0]
+    allowed = os.geteuid() == 0 or soft == resource.RLIM_INFINITY or soft >= EMULATOR_RT_PRIORITY
     return EMULATOR_RT_PRIORITY if allowed else 0
 
 

@@ -209,13 +209,14 @@ class EmulatorRack:
         self.bus_error: BaseException | None = None
         """The last error the bus raised on receiving (the drive ran on)."""
         self.sync_timer = SyncTimer()
+        """Answer times of the SYNCs (``SyncTimer``)."""
         self._own_process = False
         self._last_sync_answer = 0.0
+        self._answer_of_this_sync: list | None = None
         self.status_callback: Callable[[], None] | None = None
         """Called by the firmware thread every ``STATUS_PERIOD_S`` where it does its housekeeping (the CLI's
         status line: no other thread takes the interpreter from the drive twice a second)."""
         self._status_due = 0.0
-        """Answer times of the SYNCs (``SyncTimer``)."""
 
     def start(
         self,
@@ -257,14 +258,26 @@ class EmulatorRack:
                 array.fill(0)
             gc.collect()
             gc.freeze()
-            gc.disable()
         self._stop.clear()
         self._thread = threading.Thread(target=self._run, name="drive-firmware", daemon=True)
         self._thread.start()
+        if own_process:
+            gc.disable()  # the firmware thread collects where a pass cannot fall inside a SYNC answer
         return self
 
     def _sync_answered(self, answer_s: float, ticks_late: int, delivery_s: float | None, late: bool) -> None:
-        self.sync_timer.record(answer_s, ticks_late, delivery_s, late)
+        """A node answered a SYNC: the SYNC timer gets one sample per SYNC, the worst of the nodes' answers,
+        and the housekeeping runs after the last node's."""
+        worst = self._answer_of_this_sync
+        if worst is None:
+            self._answer_of_this_sync = worst = [answer_s, ticks_late, delivery_s, late]
+        else:
+            worst[0], worst[1] = max(worst[0], answer_s), max(worst[1], ticks_late)
+            worst[3] = worst[3] or late
+        if self._pacer is not None and self._pacer.events_pending:
+            return  # the other nodes' answers to this SYNC are queued
+        self._answer_of_this_sync = None
+        self.sync_timer.record(*worst)
         self._last_sync_answer = time.monotonic()
         self._housekeeping()
 
@@ -314,10 +327,10 @@ class EmulatorRack:
 
         try:
             self._pacer.run(step, stop=self._stop, between_chunks=serve, idle=self._receive)
-        except BaseException as error:  # noqa: BLE001 - reported by stop(); the drive disables itself
+        except BaseException as error:  # noqa: BLE001 - reported by stop(); the drive switches itself off
             self.error = error
             for axis in self.axes:
-                axis.firmware.disable()
+                axis.firmware.power_off()  # no tick runs any more: a fault reaction cannot end by itself
 
     def _receive(self, timeout_s: float) -> None:
         """Wait up to `timeout_s` for frames and hand them to the nodes, until none is waiting, a SYNC asks
@@ -408,6 +421,7 @@ class EmulatorRack:
             self._thread.join(timeout=10)
             self._thread = None
         if self._own_process:
+            gc.unfreeze()
             gc.enable()
         for axis in self.axes:
             if axis.node is not None:

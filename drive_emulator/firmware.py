@@ -398,6 +398,17 @@ class Firmware:
                 self._reset_controllers()
                 self._drop_demand()
 
+    def power_off(self) -> None:
+        """As ``disable``, and a running fault reaction ends at once in the fault state with the power stage
+        off: for a drive whose ticks stop (its thread ends, the node leaves the bus), where nothing would
+        end the reaction."""
+        with self._lock:
+            self.disable()
+            if self._si[k.SI_STATE] == bus.STATE_FAULT_REACTION:
+                k.power_off(self._si, self._s, self._x, self._fstate)
+                self._reset_controllers()
+                self._drop_demand()
+
     def clear_faults(self) -> None:
         """Reset latched faults; the drive comes back disabled (a fault still present trips again).
 

@@ -190,7 +190,7 @@ def _chain_advance(x: float, coef: np.ndarray, fstate: np.ndarray) -> float:
 
 
 @numba.njit(cache=True)
-def _power_off(si: np.ndarray, s: np.ndarray, x: np.ndarray, fstate: np.ndarray) -> None:
+def power_off(si: np.ndarray, s: np.ndarray, x: np.ndarray, fstate: np.ndarray) -> None:
     """State fault with the power stage off: the controllers forget, no current flows."""
     si[SI_STATE] = STATE_FAULT
     s[S_V_SUM] = 0.0
@@ -229,7 +229,7 @@ def latch_fault(
         si[SI_REACTION_TICKS] = 0
         si[SI_DEVIATION_RUN] = 0
         return
-    _power_off(si, s, x, fstate)
+    power_off(si, s, x, fstate)
 
 
 @numba.njit(cache=True, nogil=True)  # nogil: the CAN threads keep running meanwhile
@@ -447,7 +447,7 @@ def run_ticks(
                 ends = ends or si[SI_STANDSTILL_RUN] >= STANDSTILL_TICKS
                 ends = ends or si[SI_REACTION_RUN] >= REACTION_TIMEOUT_TICKS
             if ends:
-                _power_off(si, s, x, fstate)
+                power_off(si, s, x, fstate)
                 si[SI_EVENTS] = 1
         powered = si[SI_STATE] == STATE_ENABLED or si[SI_STATE] == STATE_FAULT_REACTION
         if not powered:

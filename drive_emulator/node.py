@@ -466,9 +466,10 @@ class DriveNode:
         self.local.nmt.send_command(0x80)  # pre-operational, heartbeat producer starts (0x1017)
 
     def shutdown(self) -> None:
-        """Disable the drive, send the final heartbeat state, leave the network."""
+        """Switch the drive off (a running fault reaction too: its ticks stop), send the final heartbeat
+        state, leave the network."""
         with self._lock:
-            self.firmware.disable()
+            self.firmware.power_off()
             self.cia.state = bus.SWITCH_ON_DISABLED
         self.local.nmt.stop_heartbeat()
         self.network.transmit([self._heartbeat()], self.counters)  # the last heartbeat
@@ -927,7 +928,9 @@ class DriveNode:
             in_session = self._session_snapshot is not None
             if not (status.state == "enabled" or status.exciting or in_session):
                 return
-            logger.warning("node %d: host heartbeat lost, disabling", self.node_id)
+            logger.warning(
+                "node %d: host heartbeat lost, fault (the fault reaction brakes, then disables)", self.node_id
+            )
             self.firmware.stop_excitation()
             if in_session:
                 self._restore_session()

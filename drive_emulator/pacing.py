@@ -30,7 +30,7 @@ from .contract.timing import TS_V
 logger = logging.getLogger(__name__)
 
 BoundaryAction = Callable[[int, float], None]
-"""What `Pacer.at_boundary` runs: ``action(due_tick, next_boundary_wall_s)``."""
+"""What `Pacer.at_boundary` runs: ``action(ticks_late, next_boundary_wall_s)``."""
 
 LATENESS_SAMPLES = 1 << 20  # chunks whose lateness is kept (at 1 ms chunks: 17 minutes)
 MAX_CATCH_UP_CHUNKS = 1
@@ -129,11 +129,11 @@ class Pacer:
     In paced modes tick k of the run has the wall-clock slot ``[t0 + k dt, t0 + (k + 1) dt)``, ``dt =
     TS_V / scale``, and is computed once its slot has begun, never earlier: chunk j (ticks ``j c`` to
     ``j c + c - 1``, c = `chunk_ticks`) is due when the slot of its last tick begins, and must be done
-    (with `between_chunks`) by the due time of the next chunk, else it is *late* (an overrun). Another
-    thread hands it events with `at_boundary` (the receive thread, a SYNC): the pacer's own thread wakes,
-    runs the ticks up to the tick boundary that followed the event's arrival and calls the event's action
-    there, as a drive samples a SYNC at its next velocity tick. One thread runs the ticks, the SYNC answers
-    and the stream: none waits for another's locks or interpreter lock in the middle of its work.
+    (with `between_chunks`) by the due time of the next chunk, else it is *late* (an overrun). Events
+    handed over with `at_boundary` (a SYNC, read by the pacer's own `idle` in the rack) run in the pacer's
+    thread: it runs the ticks up to the tick boundary that followed the event's arrival and calls the
+    event's action there, as a drive samples a SYNC at its next velocity tick. One thread runs the ticks,
+    the SYNC answers and the stream: none waits for another's locks or interpreter lock in its work.
 
     Parameters
     ----------
@@ -244,14 +244,15 @@ class Pacer:
         return self.stats()
 
     def at_boundary(self, arrival: float, action: BoundaryAction, wait_s: float = 0.0) -> bool:
-        """Call ``action(due_tick, next_boundary)`` in the pacer's thread with the drive's clock at the tick
-        boundary that followed `arrival` (``time.perf_counter`` s; `due_tick` that boundary), or later if the
-        pacer had run beyond it (then the clock is where it stood); `next_boundary` is the wall time (s) of
-        the boundary one tick later. From the pacer's own thread (its `idle`) the action runs when `idle`
-        returns; from another thread the pacer is woken if it waits without `idle` (with one, the action
-        runs when `idle` returns, by the next chunk's due time at the latest), and the caller waits up to
-        `wait_s` for the action to have run. False outside a paced run: nothing is queued and the caller
-        acts itself."""
+        """Call ``action(ticks_late, next_boundary)`` in the pacer's thread with the drive's clock at the
+        tick boundary that followed `arrival` (``time.perf_counter`` s), or where it stood if the pacer had
+        run beyond it (`ticks_late` ticks after that boundary; negative when the pacer was more than
+        ``SYNC_CATCH_UP_CHUNKS`` behind and the event runs before it); `next_boundary` is the wall time (s)
+        of the boundary one tick after that boundary. From the pacer's own thread (its `idle`) the action
+        runs when `idle` returns; from another thread the pacer is woken if it waits without `idle` (with
+        one, the action runs when `idle` returns, by the next chunk's due time at the latest), and the
+        caller waits up to `wait_s` for the action to have run. False outside a paced run: nothing is
+        queued and the caller acts itself."""
         own = threading.get_ident() == self._thread_ident  # the pacer's receiver: runs after its return
         done = threading.Event() if wait_s > 0 and not own else None
         with self._lock:
@@ -275,7 +276,7 @@ class Pacer:
                 now = time.perf_counter()
                 self._advance(min(due, self._due_ticks(now, SYNC_CATCH_UP_CHUNKS)), now)
                 try:
-                    action(due, self._start + (due + 1) * self._tick_s)
+                    action(self._ticks - due, self._start + (due + 1) * self._tick_s)
                 except Exception:  # an event's failure must not stop the drive's clock
                     logger.exception("event at tick %d failed", due)
                 finally:

@@ -1065,33 +1065,32 @@ class PdoService:
             return
         delivery = delivery_delay(timestamp)
         at_boundary = getattr(host, "at_tick_boundary", None)
-        answer = lambda due, deadline: self._answer_sync(arrival, due, delivery, deadline)  # noqa: E731
+        answer = lambda late, deadline: self._answer_sync(arrival, late, delivery, deadline)  # noqa: E731
         if at_boundary is None or not at_boundary(arrival, answer, SYNC_HANDOVER_WAIT_S):
-            self._answer_sync(arrival, None, delivery)
+            self._answer_sync(arrival, 0, delivery)
 
     def _answer_sync(
         self,
         arrival: float,
-        due_tick: int | None,
+        ticks_late: int,
         delivery_s: float | None = None,
         deadline: float | None = None,
     ) -> None:
         """Sample and send the SYNC TPDOs, then apply the RPDOs received for this SYNC and run the SYNC
         handlers (CiA 301: synchronous TPDOs carry the values at the SYNC, synchronous RPDOs are actuated
         at it; the answer goes out first, the new set-points act from this tick on either way);
-        `due_tick`: the tick boundary after the SYNC's arrival (None: the drive's present tick);
-        `delivery_s`: how long the frame took from the bus to the drive (``delivery_delay``); `deadline`:
-        the wall time (``time.perf_counter`` s) of the boundary one tick after `due_tick`: an answer handed
-        to the bus later is late by more than one velocity tick (None: not judged)."""
+        `ticks_late`: the drive's clock now in ticks after the tick boundary that followed the SYNC's
+        arrival (0 answered on arrival, without a clock); `delivery_s`: how long the frame took from the bus
+        to the drive (``delivery_delay``); `deadline`: the wall time (``time.perf_counter`` s) of the
+        boundary one tick after that one: an answer handed to the bus later is late by more than one
+        velocity tick (None: not judged)."""
         host = self._host
         if host.local.nmt.state != "OPERATIONAL":  # stopped or pre-operational since it arrived
             return
-        tick = due_tick if due_tick is not None else 0
         answered: float | None = None
         try:
             # one hold of the firmware lock: no tick runs between the sampling and the actuation
             with host._lock, host.firmware.lock:
-                tick = host.firmware.tick
                 with self._one_status():
                     messages = self._sync_messages()
                 if messages:
@@ -1107,21 +1106,19 @@ class PdoService:
                     except Exception as error:  # noqa: BLE001 - a handler's bug must not stop the bus
                         host._last_error = f"SYNC handler: {error}"
                         logger.warning("SYNC handler %r failed: %s", handler, error)
-        finally:  # counted also when the answer failed (the bus refused its TPDOs, say)
-            self._count_sync(arrival, answered, tick, due_tick, delivery_s, deadline)
+        finally:  # counted also when the answer failed (a TPDO object that raised, say)
+            self._count_sync(arrival, answered, ticks_late, delivery_s, deadline)
 
     def _count_sync(
         self,
         arrival: float,
         answered: float | None,
-        tick: int,
-        due_tick: int | None,
+        ticks_late: int,
         delivery_s: float | None,
         deadline: float | None,
     ) -> None:
         answered = time.perf_counter() if answered is None else answered
         latency = answered - arrival
-        ticks_late = 0 if due_tick is None else max(tick - due_tick, 0)
         s = self.statistics
         s.syncs_received += 1
         s.syncs_late += latency > TS_V

@@ -222,7 +222,18 @@ def test_without_numba_the_bus_says_how_to_install_it(monkeypatch) -> None:
 
 def test_python_can_logger_prints_the_drive_frames(tmp_path: Path) -> None:
     logger = subprocess.Popen(
-        [sys.executable, "-u", "-m", "can.logger", "-i", INTERFACE, "-c", "montech-belt"],
+        [
+            sys.executable,
+            "-u",
+            "-X",
+            "faulthandler",
+            "-m",
+            "can.logger",
+            "-i",
+            INTERFACE,
+            "-c",
+            "montech-belt",
+        ],  # noqa: E501
         cwd=tmp_path,
         stdout=subprocess.PIPE,
         stderr=subprocess.STDOUT,
@@ -238,7 +249,12 @@ def test_python_can_logger_prints_the_drive_frames(tmp_path: Path) -> None:
                 break
     finally:
         logger.send_signal(signal.SIGINT)
-        rest, _ = logger.communicate(timeout=30.0)
+        try:
+            rest, _ = logger.communicate(timeout=90.0)
+        except subprocess.TimeoutExpired:  # hung on the way out: its threads' stacks (faulthandler) say where
+            logger.send_signal(signal.SIGABRT)
+            rest, _ = logger.communicate(timeout=30.0)
+            pytest.fail(f"can.logger did not exit 90 s after SIGINT:\n{rest[-6000:]}")
     assert len(heartbeats) == 3, rest
     data = [line.split("DL:  1")[1].split()[0] for line in heartbeats]
     assert data == ["00", "7f", "7f"], heartbeats

@@ -261,6 +261,21 @@ def test_a_ramp_too_slow_to_end_in_time_is_cut_at_the_reaction_time_cap() -> Non
     assert np.all(fw.recorder.snapshot(400).i_cmd == 0.0) and fw.plant_state()[2] == w  # coasts
 
 
+def test_a_drive_whose_ticks_stop_switches_a_running_reaction_off() -> None:
+    """``power_off`` (the rack's thread ends, the node leaves the bus): no tick would end the reaction,
+    so it ends at once in the fault state with the power stage off; ``disable`` leaves it running."""
+    fw, events = drive({"profile.quick_stop_deceleration": 0.1})
+    travel_window_fault_at_speed(fw, events)
+    fw.run(40)
+    fw.disable()
+    assert fw.status().state == "fault_reaction"
+    fw.power_off()
+    assert fw.status().state == "fault" and "travel_window" in fw.status().faults
+    w = fw.plant_state()[2]
+    fw.run(400)
+    assert np.all(fw.recorder.snapshot(400).i_cmd == 0.0) and fw.plant_state()[2] == w  # coasts
+
+
 # ------------------------------------------------------------------------------------ coasting faults
 def coasts_at_once(fw: Firmware, events: Events, fault: str) -> None:
     """The fault switched the power stage off in its own tick: the motor (no friction) keeps its speed."""

@@ -154,6 +154,7 @@ def test_two_axes_take_one_sync_at_the_same_tick() -> None:
         assert _wait_for(lambda: len(seen[1]) == n and len(seen[2]) == n, 2.0), (len(seen[1]), len(seen[2]))
         assert seen[1] == seen[2]
         assert len(set(seen[1])) == n  # and each SYNC at a tick of its own
+        assert rack.sync_timer.count == n  # one answer time per SYNC, the worse of the two nodes'
     finally:
         rack.stop()
         host.shutdown()
@@ -194,5 +195,4 @@ def test_a_drive_in_its_own_process_collects_its_garbage_between_syncs(monkeypat
         rack.stop()
         host.shutdown()
         bus.shutdown()
-        gc.unfreeze()
-    assert gc.isenabled()
+    assert gc.isenabled() and gc.get_freeze_count() == 0

@@ -80,14 +80,14 @@ def test_an_event_runs_at_the_boundary_after_its_arrival_even_when_the_pacer_is_
         arrival = time.perf_counter()
         due = pacer.ticks_due_at(arrival)
         queued = pacer.at_boundary(
-            arrival, lambda tick, next_boundary: seen.append((tick, ran[0], threading.current_thread().name))
+            arrival, lambda late, next_boundary: seen.append((late, ran[0], threading.current_thread().name))
         )
         hold.set()
         thread.join(10)
     finally:
         hold.set()
     assert queued and due is not None and due >= 4 * 8
-    assert seen == [(due, due, thread.name)]  # at its boundary, in the pacer's thread
+    assert seen == [(0, due, thread.name)]  # at its boundary, in the pacer's thread
 
 
 def test_chunks_an_event_completes_keep_their_lateness() -> None:
@@ -140,21 +140,21 @@ def test_no_tick_runs_before_its_slot_and_events_run_at_the_next_boundary() -> N
         ran[0] += n
         steps.append((time.perf_counter(), ran[0]))
 
-    events: list[tuple[int, int]] = []  # (boundary after the arrival, ticks run when the event ran)
+    events: list[int] = []  # ticks after the boundary that followed the arrival, when the event ran
     thread = threading.Thread(target=pacer.run, args=(step, 4 * 300))
     thread.start()
     try:
         time.sleep(0.005)
         for k in range(60):
             time.sleep(0.0013 + 0.0001 * (k % 7))
-            pacer.at_boundary(time.perf_counter(), lambda tick, next_boundary: events.append((tick, ran[0])))
+            pacer.at_boundary(time.perf_counter(), lambda late, next_boundary: events.append(late))
     finally:
         thread.join(10)
     start = pacer._start
     for wall, ticks in steps:
         assert ticks <= math.floor((wall - start) / TS_V) + 1  # no tick before its slot
     assert len(events) == 60
-    late = [ticks - due for due, ticks in events]
+    late = events
     assert all(0 <= d <= 1 for d in late), late
     assert late.count(0) >= 50, late
     assert sum(n for n in np.diff([0] + [t for _, t in steps]) if 0 < n < 4) > 0, "no event ran a part-chunk"

@@ -264,6 +264,11 @@ def analyse_move(
     moved = np.flatnonzero(np.abs(theta) > 0.02 * abs(distance_rad))
     if moved.size:
         hi = min(hi, int(moved[0]))
+        if hi < lo:
+            raise ValueError(
+                f"the motor moved at tick {tick[0] + hi}, before the earliest start of the profile "
+                f"(tick {tick[0] + lo}): not the planned move"
+            )
 
     def match(k0: int) -> tuple[float, float]:
         """(mean square mismatch, constant offset) of the demand for a profile started at `k0`."""
