@@ -238,6 +238,9 @@ def test_python_can_logger_prints_the_drive_frames(tmp_path: Path) -> None:
         stdout=subprocess.PIPE,
         stderr=subprocess.STDOUT,
         text=True,
+        # as from a terminal: a CI job started in the background (`nohup ... &`) ignores SIGINT, and a
+        # Python started with it ignored never raises KeyboardInterrupt
+        preexec_fn=lambda: signal.signal(signal.SIGINT, signal.SIG_DFL),
     )
     heartbeats: list[str] = []
     try:
