@@ -550,10 +550,16 @@ def test_the_tuned_cascade_follows_3x_better_than_the_rule_of_thumb(stem, tmp_pa
     rule = move_response(plant_file, rule_of_thumb(params, report["verified"]["bandwidth_hz"]), distance)
     assert rule["kff_v"] == rule["kff_a"] == 0.0 and tuned["kff_v"] == tuned["kff_a"] == 1.0
     assert rule["following_error_rms_rad"] >= 3 * tuned["following_error_rms_rad"]
-    # the tuner's reading of its own move over CAN agrees with the drive's recorder on the same move
-    # (exactly on a linear plant; friction and backlash start the two moves from different states)
-    ratio = position["move"]["following_error_rms_rad"] / tuned["following_error_rms_rad"]
-    assert abs(ratio - 1.0) < (0.5 if in_motion else 0.05), ratio
+    # the tuner's reading of its own move over CAN agrees with the drive's recorder of that same move (the
+    # offline move above starts from rest; the session's from the state its earlier steps left)
+    move = position["move"]
+    rec = firmware.recorder.snapshot()
+    during = (rec.tick >= move["start_tick"]) & (
+        rec.tick < move["start_tick"] + math.ceil(move["duration_s"] / TS_V)
+    )
+    drive_rms = float(np.sqrt(np.mean((rec.theta_ref[during] - rec.theta[during]) ** 2)))
+    ratio = move["following_error_rms_rad"] / drive_rms
+    assert abs(ratio - 1.0) < 0.02, (ratio, int(np.count_nonzero(during)))
     if in_motion:  # the replay of the measurement in motion gives the same position result
         from tuner_host.logfile import read_log
         from tuner_host.replay import Frames, replay_frames
