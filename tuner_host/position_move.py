@@ -33,6 +33,7 @@ __all__ = [
     "MoveSettings",
     "ProfileSampler",
     "analyse_move",
+    "analyse_streamed_move",
     "move_record",
     "move_settings",
     "planned_move",
@@ -314,6 +315,41 @@ def analyse_move(
         demand_rad=pk[k0:],
         position_rad=position[k0:],
         following_error_rad=e_p[k0:],
+    )
+
+
+def analyse_streamed_move(
+    frames: np.ndarray,
+    stream_start: int,
+    kv: float,
+    sampler: ProfileSampler,
+    duration_s: float,
+    distance_rad: float,
+    held: dict[str, float],
+) -> MoveAnalysis:
+    """``analyse_move`` of a move's captured stream frames (from tick `stream_start`), with the
+    feedforward and the position window the drive held (``POSITION_SETTINGS`` read back): one reading for
+    the live session and its replay.
+
+    Raises
+    ------
+    ValueError
+        As ``analyse_move``.
+    """
+    from .capture import decode_capture
+
+    decoded = decode_capture(frames, stream_start)
+    return analyse_move(
+        decoded.tick,
+        decoded.a,
+        decoded.b,
+        kv,
+        held["position_loop.kff_v"],
+        sampler,
+        duration_s,
+        distance_rad,
+        held["position_loop.position_window"] or DEFAULT_POSITION_WINDOW_RAD,
+        held["position_loop.position_window_time_s"],
     )
 
 

@@ -62,7 +62,7 @@ from .position_measure import (
     position_section,
     position_step,
 )
-from .position_move import DEFAULT_POSITION_WINDOW_RAD, analyse_move, move_record, planned_move
+from .position_move import analyse_streamed_move, move_record, planned_move
 from .procedure import (
     MEASUREMENT_RETRIES,
     RANGING_BITS_LESS,
@@ -1399,26 +1399,17 @@ def replay_position_stage(
             )
         elif move is None:  # the move there (the way back is not streamed)
             held = {name: float(m.settings[name]) for name in POSITION_SETTINGS}
+            distance = bus.position_from_bus(m.target_position)
             sampler, duration = planned_move(
-                bus.position_from_bus(m.target_position),
+                distance,
                 held["profile.velocity"],
                 held["profile.acceleration"],
                 held["profile.deceleration"],
                 held["profile.jerk"],
             )
-            decoded = decode_capture(frames, m.stream_start)
             try:
-                analysis = analyse_move(
-                    decoded.tick,
-                    decoded.a,
-                    decoded.b,
-                    kv,
-                    held["position_loop.kff_v"],
-                    sampler,
-                    duration,
-                    bus.position_from_bus(m.target_position),
-                    held["position_loop.position_window"] or DEFAULT_POSITION_WINDOW_RAD,
-                    held["position_loop.position_window_time_s"],
+                analysis = analyse_streamed_move(
+                    frames, m.stream_start, kv, sampler, duration, distance, held
                 )
             except ValueError as error:  # as the live session: its stage stopped there and rolled back
                 text = f"the move's stream on line {m.line} cannot be read: {error}"

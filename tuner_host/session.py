@@ -84,9 +84,8 @@ from .position_measure import (
     quantise_position_amplitude,
 )
 from .position_move import (
-    DEFAULT_POSITION_WINDOW_RAD,
     MOVE_SETTLE_S,
-    analyse_move,
+    analyse_streamed_move,
     move_record,
     move_settings,
     planned_move,
@@ -999,7 +998,7 @@ class TuningSession:
             self._position_displacement = 0.0
         step = self._position_step(accepted.Kv)
         self.progress("position", 0.6)
-        move = self._position_move(accepted.Kv, ff, J_total, motor)
+        move = self._position_move(accepted.Kv, J_total, motor)
         self.progress("position", 0.95)
         c.set("excitation.injection", "velocity")
         c.set_mode(bus.MODE_PROFILE_VELOCITY)
@@ -1094,9 +1093,10 @@ class TuningSession:
         self._wait_standstill()
         return step
 
-    def _position_move(self, kv: float, ff, J_total: float, motor) -> dict:
+    def _position_move(self, kv: float, J_total: float, motor) -> dict:
         """A jerk-limited move (profile position, 0x607A with the set-point handshake) there and back,
-        inside the travel limit; the way there is read from the stream (``position_move.analyse_move``)."""
+        inside the travel limit; the way there is read from the stream
+        (``position_move.analyse_streamed_move``)."""
         c, o = self.client, self.options
         remaining = o.travel_limit_rad - self._travel_rad
         window = float(c.get("limits.travel_window"))
@@ -1141,20 +1141,8 @@ class TuningSession:
         c.move_relative(-distance)  # back where the stage started
         if not wait_until(c.target_reached, 5.0 + duration):
             raise TuningError("the move back did not reach its target (statusword bit 10)")
-        decoded = decode_capture(frames, stream_start)
         try:
-            analysis = analyse_move(
-                decoded.tick,
-                decoded.a,
-                decoded.b,
-                kv,
-                ff.kff_v,
-                sampler,
-                duration,
-                distance,
-                held["position_loop.position_window"] or DEFAULT_POSITION_WINDOW_RAD,
-                held["position_loop.position_window_time_s"],
-            )
+            analysis = analyse_streamed_move(frames, stream_start, kv, sampler, duration, distance, held)
         except ValueError as error:
             raise TuningError(f"the move's stream cannot be read: {error}") from None
         return move_record(analysis, held)
