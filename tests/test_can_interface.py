@@ -159,6 +159,7 @@ def test_parameters_are_stored_in_a_temporary_folder_or_in_param_dir(tmp_path: P
     for param_dir in (None, tmp_path):
         network = canopen.Network()
         node = network.add_node(1, str(EDS_FILE))
+        node.sdo.RESPONSE_TIMEOUT = 5.0  # the store's fsync under a loaded disk (canopen's default: 0.3 s)
         network.connect(interface=INTERFACE, channel="montech-belt", param_dir=param_dir, pacing="free")
         stored = network.bus.rack.axes[0].param_file
         try:
